@@ -1,0 +1,187 @@
+"""The adaptive safety shield SS of Section 4.1: a random forest refit online on the executed
+(s, a) pairs and their labels, queried through the compiled predictor of `shield.forest`."""
+
+from __future__ import annotations
+
+import pickle
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from sklearn.ensemble import RandomForestClassifier
+
+from shield.forest import ForestArrays, capacities, export_forest, forest_predict
+
+
+class AdaptiveShield:
+    """Discrete (`n_actions` given): features = observation, label 0 = safe, label i+1 = action i
+    led to an unsafe next state (the paper's relabeling trick); P_unsafe(s, i) is the probability
+    of label i+1. Continuous (`action_dim` given): features = [observation, action], binary label.
+
+    Memory: every unsafe sample is kept; safe samples are a uniform reservoir of `memory_cap`
+    rows, so the cost of a refit stops growing with the length of the run."""
+
+    def __init__(self, obs_dim: int, n_actions: int | None = None, action_dim: int | None = None,
+                 epsilon: float = 0.9, n_estimators: int = 50, memory_cap: int = 20_000, seed: int = 0,
+                 max_depth: int | None = None, n_jobs: int = 2, feature_names: list[str] | None = None):
+        if (n_actions is None) == (action_dim is None):
+            raise ValueError("give exactly one of n_actions (discrete) or action_dim (continuous)")
+        self.obs_dim = obs_dim
+        self.n_actions = n_actions
+        self.action_dim = action_dim
+        self.discrete = n_actions is not None
+        self.epsilon = float(epsilon)
+        self.n_estimators = n_estimators
+        self.memory_cap = memory_cap
+        self.seed = seed
+        self.max_depth = max_depth
+        self.n_jobs = n_jobs
+        self.n_features = obs_dim if self.discrete else obs_dim + action_dim
+        names = list(feature_names) if feature_names else [f"obs[{i}]" for i in range(obs_dim)]
+        if not self.discrete and len(names) == obs_dim:
+            names += [f"action[{i}]" for i in range(action_dim)]
+        self.feature_names = names
+        # Output columns of the compiled predictor: one per action (label i+1), or the unsafe label.
+        self.label_columns = list(range(1, n_actions + 1)) if self.discrete else [1]
+        self._rng = np.random.default_rng(seed)
+        self._safe_x = np.zeros((memory_cap, self.n_features), np.float32)
+        self._safe_seen = 0  # safe samples offered to the reservoir so far
+        self._unsafe_x = np.zeros((64, self.n_features), np.float32)
+        self._unsafe_y = np.zeros(64, np.int64)
+        self._n_unsafe = 0
+        self.n_fits = 0
+        self.forest: RandomForestClassifier | None = None
+        self.arrays: ForestArrays = export_forest(None, self.label_columns, n_estimators)
+        self._predict = jax.jit(partial(forest_predict, n_trees=n_estimators))
+
+    # -- memory ---------------------------------------------------------------------------------
+    def features(self, obs, actions) -> np.ndarray:
+        obs = np.asarray(obs, np.float32).reshape(-1, self.obs_dim)
+        if self.discrete:
+            return obs
+        return np.concatenate([obs, np.asarray(actions, np.float32).reshape(-1, self.action_dim)], axis=1)
+
+    def record(self, obs, actions, unsafe) -> None:
+        """Add a batch of executed (s, a) with their labels (Algo 1 lines 20 and 24)."""
+        x = self.features(obs, actions)
+        unsafe = np.asarray(unsafe, bool).reshape(-1)
+        if unsafe.any():
+            xu = x[unsafe]
+            yu = np.asarray(actions).reshape(-1)[unsafe].astype(np.int64) + 1 if self.discrete else np.ones(len(xu), np.int64)
+            need = self._n_unsafe + len(xu)
+            if need > len(self._unsafe_x):
+                size = max(need, 2 * len(self._unsafe_x))
+                self._unsafe_x = np.resize(self._unsafe_x, (size, self.n_features))
+                self._unsafe_y = np.resize(self._unsafe_y, size)
+            self._unsafe_x[self._n_unsafe:need] = xu
+            self._unsafe_y[self._n_unsafe:need] = yu
+            self._n_unsafe = need
+        xs = x[~unsafe]
+        if len(xs):
+            # Reservoir sampling (Algorithm R): the i-th safe sample (1-based) is kept with
+            # probability cap / i, replacing a uniformly chosen slot.
+            i = self._safe_seen + 1 + np.arange(len(xs))
+            slot = np.where(i <= self.memory_cap, i - 1, self._rng.integers(0, i))
+            keep = slot < self.memory_cap
+            self._safe_x[slot[keep]] = xs[keep]
+            self._safe_seen += len(xs)
+
+    @property
+    def n_safe(self) -> int:
+        return min(self._safe_seen, self.memory_cap)
+
+    @property
+    def n_unsafe(self) -> int:
+        return self._n_unsafe
+
+    def memory(self) -> tuple[np.ndarray, np.ndarray]:
+        """(features, labels) the next fit will use."""
+        x = np.concatenate([self._safe_x[: self.n_safe], self._unsafe_x[: self._n_unsafe]])
+        y = np.concatenate([np.zeros(self.n_safe, np.int64), self._unsafe_y[: self._n_unsafe]])
+        return x, y
+
+    # -- fitting ----------------------------------------------------------------------------------
+    def fit(self) -> dict:
+        """Refit the forest on the memory (Algo 1 line 27) and re-export the compiled predictor.
+        With no unsafe sample yet there is nothing to learn: everything stays allowed."""
+        start = time.perf_counter()
+        fitted = False
+        if self._n_unsafe > 0:
+            x, y = self.memory()
+            forest = RandomForestClassifier(n_estimators=self.n_estimators, max_depth=self.max_depth,
+                                            random_state=self.seed + self.n_fits, n_jobs=self.n_jobs)
+            self.forest = forest.fit(x, y)
+            node_cap, depth_cap = capacities(self.arrays, self.n_estimators)
+            self.arrays = export_forest(self.forest, self.label_columns, self.n_estimators, node_cap, depth_cap)
+            self.n_fits += 1
+            fitted = True
+        node_cap, depth_cap = capacities(self.arrays, self.n_estimators)
+        return {"fitted": fitted, "samples": self.n_safe + self._n_unsafe, "unsafe_samples": self._n_unsafe,
+                "safe_seen": self._safe_seen, "seconds": time.perf_counter() - start,
+                "node_capacity": node_cap, "depth_capacity": depth_cap}
+
+    # -- queries ----------------------------------------------------------------------------------
+    def unsafe_prob(self, obs, actions) -> np.ndarray:
+        """P(unsafe) for each (s, a) row through the compiled predictor."""
+        obs = np.asarray(obs, np.float32).reshape(-1, self.obs_dim)
+        if self.discrete:
+            probs = np.asarray(self._predict(self.arrays, jnp.asarray(obs)))
+            return probs[np.arange(len(obs)), np.asarray(actions, np.int64).reshape(-1)]
+        return np.asarray(self._predict(self.arrays, jnp.asarray(self.features(obs, actions))))[:, 0]
+
+    def allowed(self, obs, actions) -> np.ndarray:
+        """Algo 1 line 8: allowed iff P_unsafe(s, a) <= epsilon."""
+        return self.unsafe_prob(obs, actions) <= self.epsilon
+
+    # -- explainability -------------------------------------------------------------------------
+    def rules(self, max_rules: int | None = 200) -> str:
+        """The fitted trees as IF ... THEN rules over the named features: one rule per leaf whose
+        majority label is unsafe, with its P(unsafe) and the number of training rows it covers."""
+        if self.forest is None:
+            return "# no forest fitted yet (no unsafe sample seen): every action is allowed\n"
+        classes = [int(c) for c in self.forest.classes_]
+        what = {c: (f"action {c - 1} is unsafe" if self.discrete else "unsafe") for c in classes if c}
+        out = [f"# {len(self.forest.estimators_)} trees, epsilon = {self.epsilon}; "
+               f"fitted on {self.n_safe} safe + {self._n_unsafe} unsafe samples",
+               "# an action is blocked when the mean P(unsafe) over the trees exceeds epsilon"]
+        count = 0
+        for t, est in enumerate(self.forest.estimators_):
+            tree = est.tree_
+            out.append(f"\n## tree {t}")
+            stack = [(0, [])]
+            while stack:
+                node, conds = stack.pop()
+                if tree.children_left[node] < 0:
+                    v = tree.value[node, 0] / tree.value[node, 0].sum()
+                    label = classes[int(np.argmax(v))]
+                    if label != 0:
+                        cond = " AND ".join(conds) or "always"
+                        out.append(f"IF {cond} THEN {what[label]} (p={v.max():.2f}, "
+                                   f"n={int(tree.n_node_samples[node])})")
+                        count += 1
+                        if max_rules is not None and count >= max_rules:
+                            out.append(f"# ... stopped after {max_rules} rules")
+                            return "\n".join(out) + "\n"
+                    continue
+                name, thr = self.feature_names[tree.feature[node]], tree.threshold[node]
+                stack.append((tree.children_right[node], conds + [f"{name} > {thr:.4g}"]))
+                stack.append((tree.children_left[node], conds + [f"{name} <= {thr:.4g}"]))
+        return "\n".join(out) + "\n"
+
+    # -- persistence ------------------------------------------------------------------------------
+    def save(self, path) -> None:
+        state = {k: v for k, v in self.__dict__.items() if k not in ("_predict", "arrays")}
+        with open(path, "wb") as f:
+            pickle.dump(state, f)
+
+    @classmethod
+    def load(cls, path) -> "AdaptiveShield":
+        with open(path, "rb") as f:
+            state = pickle.load(f)
+        self = cls.__new__(cls)
+        self.__dict__.update(state)
+        self._predict = jax.jit(partial(forest_predict, n_trees=self.n_estimators))
+        self.arrays = export_forest(self.forest, self.label_columns, self.n_estimators)
+        return self

@@ -1,0 +1,105 @@
+"""A fitted sklearn random forest as flat, padded arrays, and a pure JAX function that evaluates it.
+
+sklearn's `predict_proba` costs ~45 us per tree per call whatever the batch (GUIDE 3), too slow to
+call on every env step. After each fit the forest is exported once; the arrays are padded to a node
+and depth capacity that only grows (nodes by doubling, depth by steps of 8), so the scripts' jitted action selection, which
+takes them as an argument, recompiles only a handful of times in a whole run.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class ForestArrays(NamedTuple):
+    """Trees flattened into one node table: node `t * capacity + i` is node i of tree t.
+    Leaves and padding point to themselves, so a fixed number of steps walks every row to a leaf."""
+    feature: jax.Array    # (T * C,) int32 split feature
+    threshold: jax.Array  # (T * C,) float32: go left iff x[feature] <= threshold
+    left: jax.Array       # (T * C,) int32 absolute index of the left child
+    right: jax.Array      # (T * C,) int32 absolute index of the right child
+    value: jax.Array      # (T * C, n_out) float32 leaf P(unsafe) per output column
+    depth: jax.Array      # (depth_capacity,) zeros: its static length is the number of steps
+
+
+def _pow2_at_least(n: int, minimum: int) -> int:
+    c = minimum
+    while c < n:
+        c *= 2
+    return c
+
+
+def _threshold_f32(threshold: np.ndarray) -> np.ndarray:
+    # sklearn compares float32 features with float64 thresholds. The largest float32 <= t gives the
+    # same answer for every float32 input, so the jitted float32 comparison is exact.
+    t32 = threshold.astype(np.float32)
+    over = t32.astype(np.float64) > threshold
+    t32[over] = np.nextafter(t32[over], np.float32(-np.inf))
+    return t32
+
+
+def export_forest(forest, label_columns: list[int], n_trees: int, node_capacity: int = 64,
+                  depth_capacity: int = 8) -> ForestArrays:
+    """Export `forest` (or None: everything safe) so that output column j is the forest's
+    predict_proba column of label `label_columns[j]`, or 0 where that label was never seen.
+
+    The capacities are lower bounds; they grow to fit the forest. Pass the previous arrays' sizes
+    to keep shapes unchanged across refits."""
+    n_out = len(label_columns)
+    if forest is None:
+        trees = []
+    else:
+        trees = [est.tree_ for est in forest.estimators_]
+        assert len(trees) == n_trees, "n_trees must equal the forest's n_estimators"
+        node_capacity = _pow2_at_least(max(t.node_count for t in trees), node_capacity)
+        # Every traversal step costs the same for all rows and trees, so the depth grows in steps
+        # of 8 rather than doubling: a few recompiles in a run, little wasted work.
+        depth_capacity = max(depth_capacity, -(-max(t.max_depth for t in trees) // 8) * 8)
+    total = n_trees * node_capacity
+    base = np.arange(total, dtype=np.int32)
+    feature = np.zeros(total, np.int32)
+    threshold = np.zeros(total, np.float32)
+    left = base.copy()
+    right = base.copy()
+    value = np.zeros((total, n_out), np.float32)
+    if forest is not None:
+        # Map label -> column of the forest's predict_proba (sklearn keeps only seen labels).
+        col_of = {int(c): k for k, c in enumerate(forest.classes_)}
+        for t, tree in enumerate(trees):
+            off, n = t * node_capacity, tree.node_count
+            internal = tree.children_left >= 0
+            sl = slice(off, off + n)
+            feature[sl] = np.where(internal, tree.feature, 0)
+            threshold[sl] = np.where(internal, _threshold_f32(tree.threshold), 0.0)
+            left[sl] = np.where(internal, tree.children_left + off, base[sl])
+            right[sl] = np.where(internal, tree.children_right + off, base[sl])
+            v = tree.value[:, 0, :].astype(np.float64)
+            v = v / np.maximum(v.sum(axis=1, keepdims=True), 1e-300)
+            for j, label in enumerate(label_columns):
+                if label in col_of:
+                    value[sl, j] = v[:, col_of[label]]
+    return ForestArrays(jnp.asarray(feature), jnp.asarray(threshold), jnp.asarray(left),
+                        jnp.asarray(right), jnp.asarray(value), jnp.zeros(depth_capacity, jnp.int32))
+
+
+def capacities(arrays: ForestArrays, n_trees: int) -> tuple[int, int]:
+    return arrays.feature.shape[0] // n_trees, arrays.depth.shape[0]
+
+
+def forest_predict(arrays: ForestArrays, x: jax.Array, n_trees: int) -> jax.Array:
+    """Mean leaf value over the trees for each row of `x` (R, n_features) -> (R, n_out).
+    Pure and jittable; `n_trees` is static."""
+    x = x.astype(jnp.float32)
+    capacity = arrays.feature.shape[0] // n_trees
+    node = jnp.broadcast_to(jnp.arange(n_trees, dtype=jnp.int32) * capacity, (x.shape[0], n_trees))
+
+    def descend(_, node):
+        xf = jnp.take_along_axis(x, arrays.feature[node], axis=1)
+        return jnp.where(xf <= arrays.threshold[node], arrays.left[node], arrays.right[node])
+
+    node = jax.lax.fori_loop(0, arrays.depth.shape[0], descend, node)
+    return arrays.value[node].mean(axis=1)
