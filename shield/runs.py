@@ -112,3 +112,33 @@ def progress(total: int, quiet: bool, desc: str):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="epoch", disable=quiet or not sys.stderr.isatty(), dynamic_ncols=True)
+
+
+# PSPO's own columns (the PSPO scripts and their ablations write them; baselines leave them out).
+SHIELD_COLUMNS = ["blocked_candidates", "fallbacks", "unsafe_buffer_size", "shield_memory",
+                  "shield_unsafe_samples", "shield_fits", "shield_fit_seconds"]
+PPO_COLUMNS = ["policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"]
+AUX_COLUMNS = ["aux_loss", "aux_kl", "distill_loss", "distill_kl_ub", "distill_kl_eb"]
+
+
+class TimedJit:
+    """`jax.jit` whose compilations are timed, so that SPS can exclude them. One ahead-of-time
+    compiled executable per distinct argument shape signature (e.g. per shield capacity)."""
+
+    def __init__(self, fn, **jit_kwargs):
+        import jax
+
+        self._jax = jax
+        self._jitted = jax.jit(fn, **jit_kwargs)
+        self._cache = {}
+        self.compile_seconds = 0.0
+
+    def __call__(self, *args):
+        leaves, treedef = self._jax.tree.flatten(args)
+        key = (treedef, tuple((getattr(x, "shape", ()), getattr(x, "dtype", type(x))) for x in leaves))
+        exe = self._cache.get(key)
+        if exe is None:
+            start = time.perf_counter()
+            exe = self._cache[key] = self._jitted.lower(*args).compile()
+            self.compile_seconds += time.perf_counter() - start
+        return exe(*args)
