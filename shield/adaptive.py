@@ -150,14 +150,14 @@ class AdaptiveShield:
         for t, est in enumerate(self.forest.estimators_):
             tree = est.tree_
             out.append(f"\n## tree {t}")
-            stack = [(0, [])]
+            stack = [(0, {})]  # node, {feature: (lower, upper)} bounds on the path to it
             while stack:
-                node, conds = stack.pop()
+                node, bounds = stack.pop()
                 if tree.children_left[node] < 0:
                     v = tree.value[node, 0] / tree.value[node, 0].sum()
                     label = classes[int(np.argmax(v))]
                     if label != 0:
-                        cond = " AND ".join(conds) or "always"
+                        cond = " AND ".join(self._interval(f, lo, hi) for f, (lo, hi) in sorted(bounds.items())) or "always"
                         out.append(f"IF {cond} THEN {what[label]} (p={v.max():.2f}, "
                                    f"n={int(tree.n_node_samples[node])})")
                         count += 1
@@ -165,10 +165,19 @@ class AdaptiveShield:
                             out.append(f"# ... stopped after {max_rules} rules")
                             return "\n".join(out) + "\n"
                     continue
-                name, thr = self.feature_names[tree.feature[node]], tree.threshold[node]
-                stack.append((tree.children_right[node], conds + [f"{name} > {thr:.4g}"]))
-                stack.append((tree.children_left[node], conds + [f"{name} <= {thr:.4g}"]))
+                f, thr = int(tree.feature[node]), float(tree.threshold[node])
+                lo, hi = bounds.get(f, (-np.inf, np.inf))
+                stack.append((tree.children_right[node], {**bounds, f: (max(lo, thr), hi)}))
+                stack.append((tree.children_left[node], {**bounds, f: (lo, min(hi, thr))}))
         return "\n".join(out) + "\n"
+
+    def _interval(self, feature: int, lo: float, hi: float) -> str:
+        name = self.feature_names[feature]
+        if lo == -np.inf:
+            return f"{name} <= {hi:.4g}"
+        if hi == np.inf:
+            return f"{name} > {lo:.4g}"
+        return f"{lo:.4g} < {name} <= {hi:.4g}"
 
     # -- persistence ------------------------------------------------------------------------------
     def save(self, path) -> None:
