@@ -133,9 +133,15 @@ class TimedJit:
         self._cache = {}
         self.compile_seconds = 0.0
 
+    def _signature(self, x):
+        """(shape, dtype, weak type): what decides whether a compiled executable accepts `x`."""
+        if not hasattr(x, "dtype"):  # a Python scalar is a weakly typed 0-d array to jit
+            x = self._jax.typeof(x)
+        return x.shape, x.dtype, getattr(x, "weak_type", False)
+
     def __call__(self, *args):
         leaves, treedef = self._jax.tree.flatten(args)
-        key = (treedef, tuple((getattr(x, "shape", ()), getattr(x, "dtype", type(x))) for x in leaves))
+        key = (treedef, tuple(map(self._signature, leaves)))
         exe = self._cache.get(key)
         if exe is None:
             start = time.perf_counter()
