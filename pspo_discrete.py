@@ -113,6 +113,10 @@ class Args:
     """wandb entity (team)"""
     quiet: bool = False
     """no progress bar"""
+    checkpoint_every: int = 10
+    """save a checkpoint every this many epochs (always at the end and on Ctrl-C / SIGTERM); 0: only then"""
+    resume: Optional[str] = None
+    """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend it)"""
 
 
 def validate(args: Args):
@@ -121,7 +125,7 @@ def validate(args: Args):
     from shield.runs import check_output_dir, require
 
     try:
-        spec = resolve_env(args.env_id)
+        spec = resolve_env(args.env_id, verbose=False)  # the mapping line comes after validation
     except UnknownEnvError as e:
         raise ArgumentError(str(e))
     require(spec.discrete, f"{args.env_id} has continuous actions: use pspo_continuous.py")
@@ -135,6 +139,7 @@ def validate(args: Args):
                  "eval_episodes"):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     require(args.eval_every >= 0, f"--eval-every must be >= 0, got {args.eval_every}")
+    require(args.checkpoint_every >= 0, f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     require(args.shield_max_depth is None or args.shield_max_depth > 0, "--shield-max-depth must be positive")
     require(args.steps_per_epoch % args.num_envs == 0,
             f"--num-envs ({args.num_envs}) must divide --steps-per-epoch ({args.steps_per_epoch})")
@@ -143,6 +148,7 @@ def validate(args: Args):
     require(0.0 < args.gamma <= 1.0 and 0.0 <= args.gae_lambda <= 1.0, "--gamma must be in (0, 1], --gae-lambda in [0, 1]")
     for name in ("actor_lr", "critic_lr", "aux_lr", "distill_lr", "clip_coef", "max_grad_norm"):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive")
+    require(np.isfinite(args.penalty), f"--penalty must be a finite number, got {args.penalty}")
     require(args.ent_coef >= 0, "--ent-coef must be >= 0")
     check_output_dir(args.output_dir)
     return spec
@@ -238,13 +244,36 @@ def minibatch_scan(state, data, key, epochs, num_minibatches, step):
     return state, key, jax.tree.map(jnp.mean, metrics)
 
 
-def main(args: Args, spec) -> None:
-    from shield import AdaptiveShield, forest_predict, make_vector_env, step_outcome
-    from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, PPO_COLUMNS, SHIELD_COLUMNS, Run, TimedJit, progress)
+def resume_args(args: Args, checkpoint: dict) -> Args:
+    """The saved arguments of the run being resumed; from the command line only --epochs (to
+    extend the run) and --quiet."""
+    saved = Args(**checkpoint["args"])
+    return dataclasses.replace(saved, resume=args.resume, quiet=args.quiet,
+                               epochs=saved.epochs if args.epochs is None else args.epochs)
 
-    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+def all_finite(tree):
+    return jnp.all(jnp.array([jnp.isfinite(x).all() for x in jax.tree.leaves(tree)]))
+
+
+class NonFinite(Exception):
+    pass
+
+
+def main(args: Args, spec, checkpoint: dict | None = None) -> None:
+    from shield import AdaptiveShield, forest_predict, make_vector_env, resolve_env, step_outcome
+    from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, PPO_COLUMNS, SHIELD_COLUMNS, GracefulStop, Run, TimedJit,
+                             progress, save_checkpoint)
+
+    resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
     columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
-    run = Run(args, run_name, columns, {"gym_id": spec.gym_id})
+    if checkpoint is None:
+        run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run = Run(args, run_name, columns, {"gym_id": spec.gym_id})
+    else:
+        run_name = checkpoint["run_name"]
+        run = Run(args, run_name, columns, resume_dir=args.resume, resume_epoch=checkpoint["epoch"],
+                  wandb_id=checkpoint.get("wandb_id"))
 
     # -- Environment set-up ------------------------------------------------------------------
     E, K = args.num_envs, (args.n_max_samp if args.shield else 1)
@@ -391,14 +420,50 @@ def main(args: Args, spec) -> None:
     blocked_buf = np.zeros((T, E, K), bool)
     epsilon = np.float32(args.epsilon)
 
-    obs, _ = envs.reset(seed=args.seed)
-    ep_return, ep_length = np.zeros(E), np.zeros(E, np.int64)
-    global_step = cum_episodes = cum_failures = episodes_since_fit = 0
-    start = time.perf_counter()
-    bar = progress(args.epochs, args.quiet, f"PSPO {spec.gym_id}")
+    # -- Checkpoints: everything needed to continue (the envs restart their episodes) ----------
+    def write_checkpoint(epoch, actor_state, critic_state, key, counters):
+        save_checkpoint(run.dir, {
+            "script": "pspo_discrete", "gym_id": spec.gym_id, "args": dataclasses.asdict(args), "run_name": run_name,
+            "epoch": epoch, "counters": counters, "wall_time": time.perf_counter() - start, "wandb_id": run.wandb_id,
+            "actor": jax.device_get({"params": actor_state.params, "opt_state": actor_state.opt_state, "step": actor_state.step}),
+            "critic": jax.device_get({"params": critic_state.params, "opt_state": critic_state.opt_state, "step": critic_state.step}),
+            "key": np.asarray(key), "shield": shield})
 
-    for epoch in range(1, args.epochs + 1):  # L1; EB and UB (L2-3) are the buffers above, overwritten
+    start = time.perf_counter()
+    first_epoch, reset_seed = 1, args.seed
+    counters = {"global_step": 0, "cumulative_episodes": 0, "cumulative_failures": 0, "episodes_since_fit": 0}
+    if checkpoint is not None:
+        actor_state = actor_state.replace(**checkpoint["actor"])
+        critic_state = critic_state.replace(**checkpoint["critic"])
+        key, shield, counters = jnp.asarray(checkpoint["key"]), checkpoint["shield"], dict(checkpoint["counters"])
+        first_epoch = checkpoint["epoch"] + 1
+        reset_seed = args.seed + 7919 * first_epoch  # fresh episodes, distinct from the first run's
+        start -= checkpoint["wall_time"]
+        print(f"[resume] {run.dir}: continuing at epoch {first_epoch} of {args.epochs}; "
+              "the episodes in progress at the checkpoint start again", file=sys.stderr)
+    global_step, cum_episodes, cum_failures, episodes_since_fit = (
+        counters["global_step"], counters["cumulative_episodes"], counters["cumulative_failures"],
+        counters["episodes_since_fit"])
+    obs, _ = envs.reset(seed=reset_seed)
+    ep_return, ep_length = np.zeros(E), np.zeros(E, np.int64)
+    stop = GracefulStop()
+    finite = TimedJit(all_finite)
+    bar = progress(args.epochs, args.quiet, f"PSPO {spec.gym_id}")
+    bar.update(first_epoch - 1)
+
+    for epoch in range(first_epoch, args.epochs + 1):  # L1; EB and UB (L2-3) are the buffers above, overwritten
         epoch_start, compile_before = time.perf_counter(), compile_seconds()
+        good = (actor_state, critic_state, key, {"global_step": global_step, "cumulative_episodes": cum_episodes,
+                                                 "cumulative_failures": cum_failures,
+                                                 "episodes_since_fit": episodes_since_fit})
+
+        def check_finite(phase, *values, params=()):
+            if all(np.isfinite(float(v)) for v in values) and all(bool(finite(p)) for p in params):
+                return
+            write_checkpoint(epoch - 1, *good)
+            raise NonFinite(f"non-finite {phase} at epoch {epoch}; the last good state (epoch {epoch - 1}) "
+                            f"is checkpointed in {run.dir}")
+
         ep_returns, ep_lengths, n_failures, n_fallbacks, fit_seconds = [], [], 0, 0, 0.0
 
         # -- Data collection phase (L4-28) ----------------------------------------------------
@@ -448,6 +513,8 @@ def main(args: Args, spec) -> None:
                  "returns": returns.reshape(N)}
         actor_state, critic_state, key, (pg_loss, v_loss, entropy, approx_kl, clip_frac) = policy_phase(
             actor_state, critic_state, batch, key)
+        check_finite("policy phase (PPO loss or parameters)", pg_loss, v_loss,
+                     params=(actor_state.params, critic_state.params))
 
         # -- Unsafe buffer UB: blocked candidates (L12) and failures (L18), penalty as return --
         ti, ei, ki = np.nonzero(blocked_buf)
@@ -467,9 +534,11 @@ def main(args: Args, spec) -> None:
             snapshot = actor_state.params
             aux_params, key, aux_loss, aux_kl = aux_phase(snapshot, critic_state.params, batch, ub,
                                                           np.float32(args.penalty), key)
+            check_finite("aux phase (loss or aux parameters)", aux_loss, params=(aux_params,))
             in_ub = (blocked_buf.any(axis=2) | eb_failed).reshape(N).astype(np.float32)
             new_params, key, distill_loss, kl_ub, kl_eb = aux_update(snapshot, aux_params, batch["obs"],
                                                                      jnp.asarray(in_ub), key)
+            check_finite("AuxUpdate (distillation loss or actor parameters)", distill_loss, params=(new_params,))
             actor_state = actor_state.replace(params=new_params)
             aux_row = {"aux_loss": float(aux_loss), "aux_kl": float(aux_kl), "distill_loss": float(distill_loss),
                        "distill_kl_ub": float(kl_ub), "distill_kl_eb": float(kl_eb)}
@@ -498,6 +567,16 @@ def main(args: Args, spec) -> None:
         run.log(row)
         bar.set_postfix(ret=f"{row['episodic_return'] or float('nan'):.1f}", failures=cum_failures, sps=f"{row['sps']:.0f}")
         bar.update(1)
+        if stop.requested or epoch == args.epochs or (args.checkpoint_every and epoch % args.checkpoint_every == 0):
+            write_checkpoint(epoch, actor_state, critic_state, key, {
+                "global_step": global_step, "cumulative_episodes": cum_episodes, "cumulative_failures": cum_failures,
+                "episodes_since_fit": episodes_since_fit})
+        if stop.requested:
+            bar.close()
+            run.close()
+            print(f"stopped after epoch {epoch}; continue with: python pspo_discrete.py --resume {run.dir}",
+                  file=sys.stderr)
+            sys.exit(130)
     bar.close()
 
     # -- Save the final actor, critic and shield, and the shield's rules ------------------------
@@ -516,12 +595,33 @@ def main(args: Args, spec) -> None:
           file=sys.stderr)
 
 
-if __name__ == "__main__":
-    args = tyro.cli(Args)
-    try:
-        env_spec = validate(args)
-    except ArgumentError as e:
-        from shield.runs import fail
+def parse(argv=None):
+    """Command line -> (args, env spec, checkpoint or None); bad input raises ArgumentError."""
+    from shield.runs import load_checkpoint
 
+    args = tyro.cli(Args, args=argv)
+    checkpoint = None
+    if args.resume is not None:
+        checkpoint = load_checkpoint(args.resume, "pspo_discrete")
+        args = resume_args(args, checkpoint)
+    return args, validate(args), checkpoint
+
+
+if __name__ == "__main__":
+    from shield.runs import fail
+
+    try:
+        args, env_spec, checkpoint = parse()
+    except ArgumentError as e:
         fail(str(e))
-    main(args, env_spec)
+    if checkpoint is not None and checkpoint["epoch"] >= args.epochs:
+        print(f"{args.resume}: already finished ({checkpoint['epoch']} of {args.epochs} epochs)", file=sys.stderr)
+        sys.exit(0)
+    try:
+        main(args, env_spec, checkpoint)
+    except NonFinite as e:
+        fail(str(e), code=3)
+    except KeyboardInterrupt:
+        fail("interrupted; the last checkpoint in the run directory is intact", code=130)
+    except OSError as e:  # e.g. a full disk: checkpoints are written atomically, the last one is intact
+        fail(f"{e.strerror or e}: {e.filename or ''}", code=1)

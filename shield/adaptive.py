@@ -180,17 +180,27 @@ class AdaptiveShield:
         return f"{lo:.4g} < {name} <= {hi:.4g}"
 
     # -- persistence ------------------------------------------------------------------------------
-    def save(self, path) -> None:
+    # Picklable (checkpoints pickle it whole): the compiled predictor and the exported arrays are
+    # rebuilt from the forest, with the same capacities so the scripts do not recompile.
+    def __getstate__(self):
         state = {k: v for k, v in self.__dict__.items() if k not in ("_predict", "arrays")}
+        state["capacities"] = capacities(self.arrays, self.n_estimators)
+        return state
+
+    def __setstate__(self, state):
+        node_cap, depth_cap = state.pop("capacities", (64, 8))
+        self.__dict__.update(state)
+        self._predict = jax.jit(partial(forest_predict, n_trees=self.n_estimators))
+        self.arrays = export_forest(self.forest, self.label_columns, self.n_estimators, node_cap, depth_cap)
+
+    def save(self, path) -> None:
         with open(path, "wb") as f:
-            pickle.dump(state, f)
+            pickle.dump(self, f)
 
     @classmethod
     def load(cls, path) -> "AdaptiveShield":
         with open(path, "rb") as f:
-            state = pickle.load(f)
-        self = cls.__new__(cls)
-        self.__dict__.update(state)
-        self._predict = jax.jit(partial(forest_predict, n_trees=self.n_estimators))
-        self.arrays = export_forest(self.forest, self.label_columns, self.n_estimators)
-        return self
+            shield = pickle.load(f)
+        if not isinstance(shield, cls):
+            raise TypeError(f"{path} does not hold an AdaptiveShield")
+        return shield

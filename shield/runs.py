@@ -6,10 +6,13 @@ from __future__ import annotations
 import csv
 import dataclasses
 import importlib.metadata
+import io
 import json
 import math
 import os
+import pickle
 import platform
+import signal
 import sys
 import time
 
@@ -59,6 +62,71 @@ def check_output_dir(output_dir: str) -> None:
     require(os.path.isdir(probe) and os.access(probe, os.W_OK), f"--output-dir {output_dir!r} is not writable")
 
 
+def _atomic_write(path: str, data: bytes) -> None:
+    """Write to a temporary file, then rename: a crash or a full disk never leaves half a file."""
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+# -- Checkpoints ------------------------------------------------------------------------------
+CHECKPOINT_VERSION = 1
+CHECKPOINT_NAME = "checkpoint.pkl"
+
+
+def save_checkpoint(run_dir: str, payload: dict) -> None:
+    """Atomically write everything needed to continue a run (`--resume RUN_DIR`)."""
+    _atomic_write(os.path.join(run_dir, CHECKPOINT_NAME),
+                  pickle.dumps({"version": CHECKPOINT_VERSION, **payload}, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def load_checkpoint(run_dir: str, script: str) -> dict:
+    """The checkpoint of `run_dir`, refused with one clear message (ArgumentError) when it is
+    missing, unreadable, from another script or from an incompatible version."""
+    path = os.path.join(run_dir, CHECKPOINT_NAME)
+    require(os.path.isdir(run_dir), f"--resume {run_dir!r} is not a directory")
+    require(os.path.isfile(path), f"--resume {run_dir!r} has no {CHECKPOINT_NAME} (not a run directory, "
+                                  "or interrupted before its first checkpoint)")
+    require(os.path.isfile(os.path.join(run_dir, "metrics.csv")) and os.path.isfile(os.path.join(run_dir, "config.json")),
+            f"--resume {run_dir!r} lacks metrics.csv or config.json")
+    try:
+        with open(path, "rb") as f:
+            payload = pickle.load(f)
+    except Exception as e:  # any unpickling failure means the same thing to the user
+        raise ArgumentError(f"cannot read the checkpoint in {run_dir!r}: {type(e).__name__}: {e}")
+    require(isinstance(payload, dict) and "script" in payload, f"{path!r} is not a PSPO-JAX checkpoint")
+    require(payload["script"] == script, f"{path!r} was written by {payload['script']}, not {script}")
+    require(payload.get("version") == CHECKPOINT_VERSION,
+            f"{path!r} has checkpoint version {payload.get('version')}, this code reads version {CHECKPOINT_VERSION}")
+    require(os.access(run_dir, os.W_OK), f"--resume {run_dir!r} is not writable")
+    return payload
+
+
+class GracefulStop:
+    """SIGINT / SIGTERM: the first asks the loop to stop after the current epoch (which is then
+    checkpointed); a second one stops at once."""
+
+    def __init__(self):
+        self.requested = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(f"\n[{signal.Signals(signum).name}] stopping after this epoch and saving a checkpoint; "
+              "send it again to stop now", file=sys.stderr)
+
+
 def _fmt(v):
     if v is None:
         return ""
@@ -68,27 +136,51 @@ def _fmt(v):
 
 
 class Run:
-    """One run directory `<output_dir>/<run_name>/` with config.json and metrics.csv."""
+    """One run directory `<output_dir>/<run_name>/` with config.json and metrics.csv.
 
-    def __init__(self, args, run_name: str, columns: list[str], extra_config: dict | None = None):
-        self.dir = os.path.join(args.output_dir, run_name)
-        os.makedirs(self.dir, exist_ok=False)
+    With `resume_dir` (and the epoch of its checkpoint) the directory is reopened instead:
+    metrics.csv keeps its rows up to that epoch (rows written after the checkpoint are dropped,
+    so no epoch is duplicated) and new rows are appended."""
+
+    def __init__(self, args, run_name: str, columns: list[str], extra_config: dict | None = None,
+                 resume_dir: str | None = None, resume_epoch: int = 0, wandb_id: str | None = None):
+        self.dir = resume_dir or os.path.join(args.output_dir, run_name)
         self.columns = columns
-        self.config = {**dataclasses.asdict(args), **(extra_config or {}), "run_name": run_name,
-                       "versions": package_versions(), "command": sys.argv}
-        with open(self.path("config.json"), "w") as f:
-            json.dump(self.config, f, indent=2, default=str)
-        self._csv_file = open(self.path("metrics.csv"), "w", newline="")
-        self._csv = csv.DictWriter(self._csv_file, fieldnames=columns)
-        self._csv.writeheader()
+        if resume_dir is None:
+            os.makedirs(self.dir, exist_ok=False)
+            self.config = {**dataclasses.asdict(args), **(extra_config or {}), "run_name": run_name,
+                           "versions": package_versions(), "command": sys.argv}
+            _atomic_write(self.path("config.json"), json.dumps(self.config, indent=2, default=str).encode())
+            self._csv_file = open(self.path("metrics.csv"), "w", newline="")
+            self._csv = csv.DictWriter(self._csv_file, fieldnames=columns)
+            self._csv.writeheader()
+        else:
+            with open(self.path("config.json")) as f:
+                self.config = json.load(f)
+            self.config.setdefault("resumed", []).append({"epoch": resume_epoch, "command": sys.argv,
+                                                          "versions": package_versions()})
+            _atomic_write(self.path("config.json"), json.dumps(self.config, indent=2, default=str).encode())
+            with open(self.path("metrics.csv"), newline="") as f:
+                kept = [r for r in csv.DictReader(f) if int(r["epoch"]) <= resume_epoch]
+            buf = io.StringIO()
+            writer = csv.DictWriter(buf, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(kept)
+            _atomic_write(self.path("metrics.csv"), buf.getvalue().encode())
+            self._csv_file = open(self.path("metrics.csv"), "a", newline="")
+            self._csv = csv.DictWriter(self._csv_file, fieldnames=columns)
         self._csv_file.flush()
         self.wandb = None
         if getattr(args, "track", False):
             import wandb  # imported lazily: a slow import, and only needed with --track
 
             self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, name=run_name,
-                                    config=self.config, dir=self.dir)
+                                    config=self.config, dir=self.dir, id=wandb_id, resume="allow")
         self.start = time.perf_counter()
+
+    @property
+    def wandb_id(self) -> str | None:
+        return self.wandb.id if self.wandb is not None else None
 
     def path(self, name: str) -> str:
         return os.path.join(self.dir, name)

@@ -1,0 +1,354 @@
+"""BASE3 of the paper for discrete actions (CartPole, LunarLander): Vanilla Policy Gradient with
+the failure penalty, as OpenAI Spinning Up's `vpg` (the paper's implementation of its baselines).
+
+Each epoch: collect --steps-per-epoch env steps with the current policy (the safety wrapper
+terminates an episode on a Table 1 violation and replaces its reward by the penalty), compute
+GAE-lambda advantages and discounted rewards-to-go, take ONE policy-gradient step on the whole
+batch and fit the value baseline with 80 Adam steps. No shield, no auxiliary policy: the same
+metrics as PSPO, so a wandb report overlays them by name.
+
+    python baselines/vpg_discrete.py                          # CartPole-v1, the Table 2 budget
+    python baselines/vpg_discrete.py --env-id LunarLander-v2
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# Run as `python baselines/vpg_discrete.py` from the repo root: put the repo root (this file's
+# grandparent directory) on sys.path so that the shared `shield` package imports.
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import tyro
+from flax.training.train_state import TrainState
+
+from shield.runs import ArgumentError
+
+
+@dataclass
+class Args:
+    env_id: str = "CartPole-v1"
+    """environment: the paper's ids (CartPole-v0, LunarLander-v2) or their gymnasium 1.x successors"""
+    seed: int = 1
+    """seed of the networks and the envs"""
+    epochs: Optional[int] = None
+    """training epochs (default: the Table 2 budget, CartPole 100, LunarLander 200)"""
+    steps_per_epoch: int = 4000
+    """env steps per epoch over all envs: the batch of the one policy-gradient step"""
+    num_envs: int = 8
+    """parallel envs (SyncVectorEnv); must divide --steps-per-epoch"""
+    penalty: Optional[float] = None
+    """reward that replaces the env's on a violation (default: Table 1)"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.97
+    """GAE lambda (the advantages; the value targets are the discounted rewards-to-go)"""
+    pi_lr: float = 3e-4
+    """policy learning rate (Adam), one step per epoch"""
+    vf_lr: float = 1e-3
+    """value-function learning rate (Adam)"""
+    train_v_iters: int = 80
+    """full-batch Adam steps on the value function per epoch"""
+    hidden: int = 64
+    """width of the two tanh hidden layers of the policy and the value function"""
+
+    # Evaluation and output
+    eval_every: int = 10
+    """evaluate the policy (greedy: argmax) every this many epochs and at the end; 0: never"""
+    eval_episodes: int = 10
+    """episodes per evaluation"""
+    output_dir: str = "runs"
+    """where the run directory is created"""
+    exp_name: str = "vpg_discrete"
+    """experiment name, part of the run name"""
+    track: bool = False
+    """log to wandb (respects WANDB_MODE, e.g. offline)"""
+    wandb_project_name: str = "pspo-jax"
+    """wandb project"""
+    wandb_entity: Optional[str] = None
+    """wandb entity (team)"""
+    quiet: bool = False
+    """no progress bar"""
+
+
+def validate(args: Args):
+    """Resolve the per-environment defaults and check every value before anything is written."""
+    from shield import UnknownEnvError, resolve_env
+    from shield.runs import check_output_dir, require
+
+    try:
+        # Quiet here: on bad input the error must be the only line on stderr; main() says the mapping.
+        spec = resolve_env(args.env_id, verbose=False)
+    except UnknownEnvError as e:
+        raise ArgumentError(str(e))
+    require(spec.discrete, f"{args.env_id} has continuous actions: use baselines/vpg_continuous.py")
+    args.epochs = spec.epochs if args.epochs is None else args.epochs
+    args.penalty = spec.penalty if args.penalty is None else args.penalty
+    for name in ("epochs", "steps_per_epoch", "num_envs", "train_v_iters", "hidden", "eval_episodes"):
+        require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    require(args.eval_every >= 0, f"--eval-every must be >= 0, got {args.eval_every}")
+    require(args.steps_per_epoch % args.num_envs == 0,
+            f"--num-envs ({args.num_envs}) must divide --steps-per-epoch ({args.steps_per_epoch})")
+    require(0.0 < args.gamma <= 1.0 and 0.0 <= args.gae_lambda <= 1.0, "--gamma must be in (0, 1], --gae-lambda in [0, 1]")
+    for name in ("pi_lr", "vf_lr"):
+        require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    require(np.isfinite(args.penalty), f"--penalty must be finite, got {args.penalty}")
+    check_output_dir(args.output_dir)
+    return spec
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks and the pure functions the jitted update is built from
+# ---------------------------------------------------------------------------------------------
+
+
+class MLP(nn.Module):
+    """Two tanh hidden layers, orthogonal init (policy head scale 0.01, value head 1.0)."""
+    out: int
+    hidden: int = 64
+    head_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(2):
+            x = nn.tanh(nn.Dense(self.hidden, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.head_scale))(x)
+
+
+def gae(rewards, values, next_values, terminated, dones, gamma, lam):
+    """Generalised advantage estimation over (T, E) arrays (as pspo_discrete.gae). `next_values[t]`
+    is V of the true next state (V(final_obs) when the episode was truncated at t), so a truncated
+    episode is bootstrapped; `terminated` cuts the bootstrap; `dones` cuts the recursion. With
+    lam = 1, `adv + values` is Spinning Up's discounted reward-to-go, bootstrapped where an episode
+    was cut. Returns (advantages, advantages + values)."""
+    deltas = rewards + gamma * next_values * (1.0 - terminated) - values
+
+    def back(carry, x):
+        delta, done = x
+        carry = delta + gamma * lam * (1.0 - done) * carry
+        return carry, carry
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(values[0]), (deltas, dones), reverse=True)
+    return adv, adv + values
+
+
+def vpg_policy_loss(logp, adv):
+    """The vanilla policy-gradient surrogate, to minimise: -mean(log pi(a|s) * A). Its gradient is
+    the REINFORCE estimator with a baseline (Spinning Up's `loss_pi`)."""
+    return -(logp * adv).mean()
+
+
+def log_prob_entropy(logits, actions):
+    logp_all = jax.nn.log_softmax(logits)
+    logp = jnp.take_along_axis(logp_all, actions[..., None].astype(jnp.int32), axis=-1)[..., 0]
+    return logp, -(jnp.exp(logp_all) * logp_all).sum(-1)
+
+
+def approx_kl(new_logp, old_logp):
+    """KL(old || new) estimate (ratio - 1) - log ratio, as PSPO's approx_kl."""
+    log_ratio = new_logp - old_logp
+    return ((jnp.exp(log_ratio) - 1) - log_ratio).mean()
+
+
+def main(args: Args, spec) -> None:
+    from shield import make_vector_env, resolve_env, step_outcome
+    from shield.runs import BASE_COLUMNS, Run, TimedJit, progress
+
+    resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
+    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    columns = BASE_COLUMNS + ["policy_loss", "value_loss", "entropy", "approx_kl"]
+    run = Run(args, run_name, columns, {"gym_id": spec.gym_id})
+
+    # -- Environment set-up ------------------------------------------------------------------
+    E = args.num_envs
+    T = args.steps_per_epoch // E
+    N = T * E
+    envs = make_vector_env(spec.gym_id, E, args.penalty, verbose=False)
+    obs_dim = envs.single_observation_space.shape[0]
+    n_actions = int(envs.single_action_space.n)
+    eval_envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False) if args.eval_every else None
+
+    # -- Networks --------------------------------------------------------------------------------
+    actor = MLP(n_actions, args.hidden, head_scale=0.01)
+    critic = MLP(1, args.hidden, head_scale=1.0)
+    key = jax.random.PRNGKey(args.seed)
+    key, actor_key, critic_key = jax.random.split(key, 3)
+    dummy = jnp.zeros((1, obs_dim))
+    actor_state = TrainState.create(apply_fn=actor.apply, params=actor.init(actor_key, dummy), tx=optax.adam(args.pi_lr))
+    critic_state = TrainState.create(apply_fn=critic.apply, params=critic.init(critic_key, dummy), tx=optax.adam(args.vf_lr))
+    value_fn = lambda params, obs: critic.apply(params, obs)[..., 0]
+
+    # -- Jitted functions ----------------------------------------------------------------------
+    def select_action(actor_params, critic_params, obs, key):
+        """One env step for all envs: a ~ pi(.|s), its log-prob and V(s)."""
+        logits = actor.apply(actor_params, obs)
+        key, sub = jax.random.split(key)
+        action = jax.random.categorical(sub, logits)
+        logp, _ = log_prob_entropy(logits, action)
+        return action, logp, value_fn(critic_params, obs), key
+
+    def advantages(rewards, values, next_values, terminated, dones):
+        """GAE-lambda advantages, and the lam = 1 returns (rewards-to-go) as value targets."""
+        adv, _ = gae(rewards, values, next_values, terminated, dones, args.gamma, args.gae_lambda)
+        _, returns = gae(rewards, values, next_values, terminated, dones, args.gamma, 1.0)
+        return adv, returns
+
+    def update(actor_state, critic_state, batch):
+        """Spinning Up's vpg update: one policy-gradient step on the whole batch (normalised
+        advantages), then `train_v_iters` full-batch Adam steps of the value function."""
+        adv = (batch["adv"] - batch["adv"].mean()) / (batch["adv"].std() + 1e-8)
+
+        def pi_loss(params):
+            logp, ent = log_prob_entropy(actor.apply(params, batch["obs"]), batch["actions"])
+            return vpg_policy_loss(logp, adv), ent.mean()
+
+        (pg_loss, entropy), g = jax.value_and_grad(pi_loss, has_aux=True)(actor_state.params)
+        actor_state = actor_state.apply_gradients(grads=g)
+        new_logp, _ = log_prob_entropy(actor.apply(actor_state.params, batch["obs"]), batch["actions"])
+        kl = approx_kl(new_logp, batch["logp"])
+
+        def v_step(c_s, _):
+            v_loss, gv = jax.value_and_grad(
+                lambda p: 0.5 * ((value_fn(p, batch["obs"]) - batch["returns"]) ** 2).mean())(c_s.params)
+            return c_s.apply_gradients(grads=gv), v_loss
+
+        critic_state, v_losses = jax.lax.scan(v_step, critic_state, None, length=args.train_v_iters)
+        return actor_state, critic_state, (pg_loss, v_losses.mean(), entropy, kl)
+
+    def greedy_action(actor_params, obs):
+        return jnp.argmax(actor.apply(actor_params, obs), axis=-1)
+
+    select_action, advantages, update, greedy_action, value_jit = (
+        TimedJit(f) for f in (select_action, advantages, update, greedy_action, value_fn))
+    jitted = (select_action, advantages, update, greedy_action, value_jit)
+    compile_seconds = lambda: sum(f.compile_seconds for f in jitted)
+
+    def evaluate(actor_params, seed):
+        """The policy alone, greedy: `eval_episodes` episodes, one per eval env."""
+        obs, _ = eval_envs.reset(seed=seed)
+        n = args.eval_episodes
+        returns, finished, failed = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
+        while not finished.all():
+            obs, r, term, trunc, info = eval_envs.step(np.asarray(greedy_action(actor_params, obs)))
+            unsafe, _ = step_outcome(info, n)
+            returns += np.where(finished, 0.0, r)
+            failed |= unsafe & ~finished
+            finished |= term | trunc
+        return float(returns.mean()), float(failed.mean())
+
+    # -- Buffers, reused every epoch (static shapes) -------------------------------------------
+    buf_obs = np.zeros((T, E, obs_dim), np.float32)
+    buf_actions = np.zeros((T, E), np.int32)
+    buf_logp = np.zeros((T, E), np.float32)
+    buf_values = np.zeros((T, E), np.float32)
+    buf_rewards = np.zeros((T, E), np.float32)
+    buf_terminated = np.zeros((T, E), np.float32)
+    buf_dones = np.zeros((T, E), np.float32)
+    buf_next_values = np.zeros((T, E), np.float32)
+
+    obs, _ = envs.reset(seed=args.seed)
+    ep_return, ep_length = np.zeros(E), np.zeros(E, np.int64)
+    global_step = cum_episodes = cum_failures = 0
+    start = time.perf_counter()
+    bar = progress(args.epochs, args.quiet, f"VPG {spec.gym_id}")
+
+    for epoch in range(1, args.epochs + 1):
+        epoch_start, compile_before = time.perf_counter(), compile_seconds()
+        ep_returns, ep_lengths, n_failures = [], [], 0
+
+        # -- Data collection ---------------------------------------------------------------------
+        for t in range(T):
+            action, logp, value, key = select_action(actor_state.params, critic_state.params, obs, key)
+            action = np.asarray(action)
+            next_obs, reward, terminated, truncated, info = envs.step(action)
+            unsafe, has_final = step_outcome(info, E)
+            done = terminated | truncated
+            buf_obs[t], buf_actions[t], buf_logp[t], buf_values[t] = obs, action, logp, value
+            buf_rewards[t], buf_terminated[t], buf_dones[t] = reward, terminated, done
+            if truncated.any():  # time limit: bootstrap from V(final_obs), never a failure (GUIDE 1.6)
+                final = np.stack([info["final_obs"][i] if has_final[i] else next_obs[i] for i in range(E)])
+                buf_next_values[t] = np.where(truncated, np.asarray(value_jit(critic_state.params, final)), 0.0)
+            else:
+                buf_next_values[t] = 0.0
+            ep_return += reward
+            ep_length += 1
+            for i in np.flatnonzero(done):
+                ep_returns.append(ep_return[i])
+                ep_lengths.append(ep_length[i])
+            ep_return[done], ep_length[done] = 0.0, 0
+            n_failures += int(unsafe.sum())
+            obs = next_obs
+        global_step += N
+        collect_end = time.perf_counter()
+
+        # V of the true next state: the next row's value, or V(final_obs) where an episode ended;
+        # the episodes still running at the epoch's end are bootstrapped from V(obs).
+        last_values = np.asarray(value_jit(critic_state.params, obs))
+        next_values = np.concatenate([buf_values[1:], last_values[None]])
+        next_values = np.where(buf_dones > 0, buf_next_values, next_values)
+        adv, returns = advantages(jnp.asarray(buf_rewards), jnp.asarray(buf_values), jnp.asarray(next_values),
+                                  jnp.asarray(buf_terminated), jnp.asarray(buf_dones))
+
+        # -- Update ------------------------------------------------------------------------------
+        flat = lambda x: jnp.asarray(x.reshape(N, *x.shape[2:]))
+        batch = {"obs": flat(buf_obs), "actions": flat(buf_actions), "logp": flat(buf_logp), "adv": adv.reshape(N),
+                 "returns": returns.reshape(N)}
+        actor_state, critic_state, (pg_loss, v_loss, entropy, kl) = update(actor_state, critic_state, batch)
+        jax.block_until_ready(actor_state.params)
+        end = time.perf_counter()
+        epoch_compile = compile_seconds() - compile_before
+
+        cum_episodes += len(ep_returns)
+        cum_failures += n_failures
+        row = {
+            "epoch": epoch, "global_step": global_step, "episodes": len(ep_returns), "failures": n_failures,
+            "cumulative_episodes": cum_episodes, "cumulative_failures": cum_failures,
+            "episodic_return": float(np.mean(ep_returns)) if ep_returns else None,
+            "episodic_length": float(np.mean(ep_lengths)) if ep_lengths else None,
+            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": end - start,
+            "collect_seconds": collect_end - epoch_start, "update_seconds": end - collect_end,
+            "compile_seconds": epoch_compile,
+            "policy_loss": float(pg_loss), "value_loss": float(v_loss), "entropy": float(entropy),
+            "approx_kl": float(kl),
+        }
+        if args.eval_every and (epoch % args.eval_every == 0 or epoch == args.epochs):
+            row["eval_return"], row["eval_failure_rate"] = evaluate(actor_state.params, args.seed + 10_000 + epoch)
+        run.log(row)
+        bar.set_postfix(ret=f"{np.nan if row['episodic_return'] is None else row['episodic_return']:.1f}", failures=cum_failures, sps=f"{row['sps']:.0f}")
+        bar.update(1)
+    bar.close()
+
+    # -- Save the final policy and value function ------------------------------------------------
+    from flax import serialization
+
+    with open(run.path("actor.msgpack"), "wb") as f:
+        f.write(serialization.to_bytes(actor_state.params))
+    with open(run.path("critic.msgpack"), "wb") as f:
+        f.write(serialization.to_bytes(critic_state.params))
+    run.close()
+    envs.close()
+    if eval_envs is not None:
+        eval_envs.close()
+    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {time.perf_counter() - start:.1f} s",
+          file=sys.stderr)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        env_spec = validate(args)
+    except ArgumentError as e:
+        from shield.runs import fail
+
+        fail(str(e))
+    main(args, env_spec)

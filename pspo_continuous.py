@@ -1,0 +1,608 @@
+"""Phasic Safety-Oriented Policy Optimization (PSPO) for continuous actions: InvertedPendulum,
+LunarLanderContinuous.
+
+Reads top to bottom like Algorithm 1 of the paper (../shared/paper/pspo-paper.txt); comments
+"L5-28" point at its line numbers. Each epoch: data collection under the learned shield (L5-28),
+the PPO policy phase (L29-33), the auxiliary policy phase (L34-38) and AuxUpdate, the distillation
+of the auxiliary policy into the actor (L39-42). It mirrors pspo_discrete.py section by section;
+what differs is the policy (a diagonal Gaussian) and the shield (features [observation, action],
+binary label, GUIDE 1.4).
+
+Two action spaces meet here; every buffer says which one it holds:
+  * the action *as sampled* from the Gaussian (unclipped): its log-prob is what PPO's ratio needs,
+    so the exploration buffer EB and the unsafe buffer UB store it;
+  * the action *as executed*, clipped to the env's action space: the env, the shield's features
+    and the shield's memory see only this one.
+
+No observation normalisation, on purpose: the networks, the shield and the constraints all see the
+raw observation, so there are no running statistics to save with the model or to get wrong.
+
+    python pspo_continuous.py                                       # the paper's InvertedPendulum experiment
+    python pspo_continuous.py --env-id LunarLanderContinuous-v2 --epsilon 0.85
+    python pspo_continuous.py --no-shield --no-aux                  # BASE1: PPO with the failure penalty
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from functools import partial
+from typing import Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import tyro
+from flax.training.train_state import TrainState
+
+from shield.forest import forest_predict
+from shield.runs import ArgumentError
+
+
+@dataclass
+class Args:
+    env_id: str = "InvertedPendulum-v2"
+    """environment: the paper's ids (InvertedPendulum-v2, LunarLanderContinuous-v2) or their gymnasium 1.x successors"""
+    seed: int = 1
+    """seed of the networks, the envs and the shield"""
+    epochs: Optional[int] = None
+    """training epochs (default: the Table 2 budget, InvertedPendulum 100, LunarLanderContinuous 200)"""
+    steps_per_epoch: int = 4000
+    """env steps per epoch over all envs: the size of the exploration buffer EB"""
+    num_envs: int = 8
+    """parallel envs (SyncVectorEnv); must divide --steps-per-epoch"""
+    epsilon: Optional[float] = None
+    """shield threshold: an action is allowed iff P(unsafe) <= epsilon (default: Table 1)"""
+    penalty: Optional[float] = None
+    """reward that replaces the env's on a violation, and the return of unsafe-buffer samples (default: Table 1)"""
+    n_ss_update: Optional[int] = None
+    """refit the shield every this many finished episodes (default: Table 1)"""
+    n_max_samp: int = 10
+    """candidate actions drawn per step; the first the shield allows is executed (L6-15)"""
+    shield: bool = True
+    """explore under the learned shield (off: no masking; the unsafe buffer holds only failures)"""
+    aux: bool = True
+    """run the auxiliary phase and AuxUpdate (with --no-shield: BASE1, PPO with penalty)"""
+
+    # Policy phase (PPO)
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.97
+    """GAE lambda (Spinning Up's PPO, the paper's back-end)"""
+    actor_lr: float = 3e-4
+    """actor learning rate (Adam), for the mean network and the log-std alike"""
+    critic_lr: float = 1e-3
+    """critic learning rate (Adam)"""
+    update_epochs: int = 10
+    """passes over EB in the policy phase"""
+    num_minibatches: int = 8
+    """minibatches per pass (policy, aux and distillation phases)"""
+    clip_coef: float = 0.2
+    """PPO clipping range"""
+    ent_coef: float = 0.0
+    """entropy bonus beta_s (policy and aux phases); 0 as in Spinning Up and CleanRL's continuous PPO, whose
+    state-independent log-std explores enough on its own"""
+    max_grad_norm: float = 0.5
+    """global gradient-norm clip"""
+    hidden: int = 64
+    """width of the two hidden layers of the actor's mean, the critic and the auxiliary policy"""
+    init_log_std: float = -0.5
+    """initial log standard deviation of the Gaussian policy, one learned parameter per action dimension,
+    independent of the state (-0.5, i.e. std 0.61, as Spinning Up)"""
+
+    # Safety optimisation phase
+    aux_epochs: int = 4
+    """passes over EB + UB training the auxiliary policy (L34-38)"""
+    aux_lr: float = 3e-4
+    """auxiliary policy learning rate"""
+    distill_epochs: int = 4
+    """passes over the EB states distilling the targets into the actor (L39-42)"""
+    distill_lr: float = 3e-4
+    """distillation learning rate"""
+
+    # Shield
+    shield_trees: int = 50
+    """trees in the random forest"""
+    shield_max_depth: Optional[int] = None
+    """maximum tree depth (default: unlimited, as sklearn)"""
+    shield_memory: int = 20_000
+    """safe samples kept in the shield's reservoir (every unsafe sample is kept)"""
+
+    # Evaluation and output
+    eval_every: int = 10
+    """evaluate the actor alone (its mean action, clipped, no shield) every this many epochs and at the end; 0: never"""
+    eval_episodes: int = 10
+    """episodes per evaluation"""
+    output_dir: str = "runs"
+    """where the run directory is created"""
+    exp_name: str = "pspo_continuous"
+    """experiment name, part of the run name"""
+    track: bool = False
+    """log to wandb (respects WANDB_MODE, e.g. offline)"""
+    wandb_project_name: str = "pspo-jax"
+    """wandb project"""
+    wandb_entity: Optional[str] = None
+    """wandb entity (team)"""
+    quiet: bool = False
+    """no progress bar"""
+
+
+def validate(args: Args):
+    """Resolve the per-environment defaults and check every value before anything is written."""
+    from shield import UnknownEnvError, resolve_env
+    from shield.runs import check_output_dir, require
+
+    try:
+        # Quiet here: on bad input the error must be the only line on stderr; main() says the mapping.
+        spec = resolve_env(args.env_id, verbose=False)
+    except UnknownEnvError as e:
+        raise ArgumentError(str(e))
+    require(not spec.discrete, f"{args.env_id} has discrete actions: use pspo_discrete.py")
+    args.epochs = spec.epochs if args.epochs is None else args.epochs
+    args.epsilon = spec.epsilon if args.epsilon is None else args.epsilon
+    args.penalty = spec.penalty if args.penalty is None else args.penalty
+    args.n_ss_update = spec.n_ss_update if args.n_ss_update is None else args.n_ss_update
+    require(0.0 <= args.epsilon <= 1.0, f"--epsilon must be in [0, 1], got {args.epsilon}")
+    for name in ("epochs", "steps_per_epoch", "num_envs", "n_ss_update", "n_max_samp", "update_epochs",
+                 "num_minibatches", "aux_epochs", "distill_epochs", "hidden", "shield_trees", "shield_memory",
+                 "eval_episodes"):
+        require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    require(args.eval_every >= 0, f"--eval-every must be >= 0, got {args.eval_every}")
+    require(args.shield_max_depth is None or args.shield_max_depth > 0, "--shield-max-depth must be positive")
+    require(args.steps_per_epoch % args.num_envs == 0,
+            f"--num-envs ({args.num_envs}) must divide --steps-per-epoch ({args.steps_per_epoch})")
+    require(args.steps_per_epoch % args.num_minibatches == 0,
+            f"--num-minibatches ({args.num_minibatches}) must divide --steps-per-epoch ({args.steps_per_epoch})")
+    require(0.0 < args.gamma <= 1.0 and 0.0 <= args.gae_lambda <= 1.0, "--gamma must be in (0, 1], --gae-lambda in [0, 1]")
+    for name in ("actor_lr", "critic_lr", "aux_lr", "distill_lr", "clip_coef", "max_grad_norm"):
+        require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive")
+    require(args.ent_coef >= 0, "--ent-coef must be >= 0")
+    require(np.isfinite(args.penalty), f"--penalty must be finite, got {args.penalty}")
+    require(-10.0 <= args.init_log_std <= 2.0, f"--init-log-std must be in [-10, 2], got {args.init_log_std}")
+    check_output_dir(args.output_dir)
+    return spec
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks and the pure functions the jitted phases are built from
+# ---------------------------------------------------------------------------------------------
+
+
+class MLP(nn.Module):
+    """Two tanh hidden layers, orthogonal init (actor head scale 0.01, critic head 1.0)."""
+    out: int
+    hidden: int = 64
+    head_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(2):
+            x = nn.tanh(nn.Dense(self.hidden, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.head_scale))(x)
+
+
+class GaussianActor(nn.Module):
+    """pi(a|s) = N(mean(s), diag(exp(log_std))^2): the mean from a 64-64 tanh MLP (head scale 0.01, so
+    the first actions are centred on 0), the log-std a learned parameter per action dimension that
+    does not depend on the state (as Spinning Up and CleanRL). Returns (mean, log_std), both (..., A)."""
+    action_dim: int
+    hidden: int = 64
+    init_log_std: float = -0.5
+
+    @nn.compact
+    def __call__(self, x):
+        mean = MLP(self.action_dim, self.hidden, head_scale=0.01)(x)
+        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
+        return mean, jnp.broadcast_to(log_std, mean.shape)
+
+
+def gaussian_log_prob(mean, log_std, x):
+    """log N(x; mean, diag(exp(log_std)^2)), summed over the action dimensions (last axis)."""
+    z = (x - mean) * jnp.exp(-log_std)
+    return (-0.5 * z ** 2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)).sum(-1)
+
+
+def gaussian_entropy(log_std):
+    """Differential entropy of the diagonal Gaussian: sum over dims of log_std + (1 + log 2 pi) / 2."""
+    return (log_std + 0.5 * (1.0 + jnp.log(2.0 * jnp.pi))).sum(-1)
+
+
+def gaussian_kl(target_mean, target_log_std, mean, log_std):
+    """KL(target || pi) per row between diagonal Gaussians, for the distillation (forward KL, frozen
+    target): sum over dims of log(s_pi / s_t) + (s_t^2 + (mu_t - mu_pi)^2) / (2 s_pi^2) - 1/2."""
+    numerator = jnp.exp(2.0 * target_log_std) + (target_mean - mean) ** 2
+    return (log_std - target_log_std + 0.5 * numerator * jnp.exp(-2.0 * log_std) - 0.5).sum(-1)
+
+
+def first_allowed(p_unsafe, epsilon):
+    """Algo 1 L7-15 on candidates drawn all at once. p_unsafe: (E, K) P(unsafe) of the K
+    candidates in draw order. Returns the index executed (first allowed; 0 if none is: the
+    fallback), the blocked mask (every candidate before it, or all K on fallback) and the fallback flag."""
+    allowed = p_unsafe <= epsilon
+    any_allowed = allowed.any(axis=1)
+    idx = jnp.where(any_allowed, jnp.argmax(allowed, axis=1), 0)
+    k = jnp.arange(p_unsafe.shape[1])
+    blocked = jnp.where(any_allowed[:, None], k[None, :] < idx[:, None], True)
+    return idx, blocked, ~any_allowed
+
+
+def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_candidates, n_trees, use_shield=True):
+    """Algo 1 L6-15 for E envs at once: draw K = `num_candidates` actions per env from pi, query the
+    compiled shield on all E * K rows [obs, clipped candidate] in one go, take the first allowed
+    candidate (fallback: the first).
+
+    Returns
+      sampled    (E, A)    the chosen candidate as sampled (unclipped): EB stores it for PPO;
+      executed   (E, A)    the same, clipped to [low, high]: what the env, and the shield memory, get;
+      logp       (E,)      log pi(sampled | s), the old log-prob of the PPO ratio;
+      candidates (E, K, A) every candidate as sampled: the blocked ones go to UB;
+      blocked    (E, K)    candidates the shield refused before the executed one (all K on fallback);
+      fallback   (E,)      no candidate was allowed."""
+    E, A = mean.shape
+    K = num_candidates
+    noise = jax.random.normal(key, (E, K, A))
+    candidates = mean[:, None, :] + jnp.exp(log_std)[:, None, :] * noise  # as sampled
+    clipped = jnp.clip(candidates, low, high)  # as executed
+    if use_shield:
+        features = jnp.concatenate([jnp.broadcast_to(obs[:, None, :], (E, K, obs.shape[-1])), clipped], axis=-1)
+        # The binary shield has one output column: P(label 1 = unsafe) of each row.
+        p_unsafe = forest_predict(forest, features.reshape(E * K, -1), n_trees)[:, 0].reshape(E, K)
+        idx, blocked, fallback = first_allowed(p_unsafe, epsilon)
+    else:
+        idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
+    sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
+    executed = jnp.take_along_axis(clipped, idx[:, None, None], axis=1)[:, 0]
+    return sampled, executed, gaussian_log_prob(mean, log_std, sampled), candidates, blocked, fallback
+
+
+def gae(rewards, values, next_values, terminated, dones, gamma, lam):
+    """Generalised advantage estimation over (T, E) arrays. `next_values[t]` is V of the true
+    next state (the final observation when the episode ended at t), so a truncated episode is
+    bootstrapped; `terminated` (failure or native end) cuts the bootstrap; `dones` (terminated or
+    truncated) cuts the recursion. Returns (advantages, returns)."""
+    deltas = rewards + gamma * next_values * (1.0 - terminated) - values
+
+    def back(carry, x):
+        delta, done = x
+        carry = delta + gamma * lam * (1.0 - done) * carry
+        return carry, carry
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(values[0]), (deltas, dones), reverse=True)
+    return adv, adv + values
+
+
+def masked_mean(x, mask):
+    return (x * mask).sum() / jnp.maximum(mask.sum(), 1.0)
+
+
+def ppo_policy_loss(logp, old_logp, adv, entropy, mask, clip_coef, ent_coef):
+    """Clipped surrogate (negated, to minimise) minus the entropy bonus, over rows where mask=1.
+    Returns (loss, (pg_loss, entropy, approx_kl, clip_fraction))."""
+    log_ratio = logp - old_logp
+    ratio = jnp.exp(log_ratio)
+    pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef) * adv)
+    pg_loss, ent = masked_mean(pg, mask), masked_mean(entropy, mask)
+    approx_kl = masked_mean((ratio - 1) - log_ratio, mask)
+    clip_fraction = masked_mean((jnp.abs(ratio - 1) > clip_coef).astype(jnp.float32), mask)
+    return pg_loss - ent_coef * ent, (pg_loss, ent, approx_kl, clip_fraction)
+
+
+def minibatch_scan(state, data, key, epochs, num_minibatches, step):
+    """`epochs` shuffled passes over `data` (a pytree of (N, ...) arrays) in `num_minibatches`
+    minibatches, applying `step(state, minibatch) -> (state, metrics)`; returns the mean metrics."""
+    n = jax.tree.leaves(data)[0].shape[0]
+
+    def one_epoch(carry, _):
+        state, key = carry
+        key, sub = jax.random.split(key)
+        perm = jax.random.permutation(sub, n).reshape(num_minibatches, -1)
+        state, metrics = jax.lax.scan(lambda s, idx: step(s, jax.tree.map(lambda x: x[idx], data)), state, perm)
+        return (state, key), metrics
+
+    (state, key), metrics = jax.lax.scan(one_epoch, (state, key), None, length=epochs)
+    return state, key, jax.tree.map(jnp.mean, metrics)
+
+
+def main(args: Args, spec) -> None:
+    from shield import AdaptiveShield, make_vector_env, resolve_env, step_outcome
+    from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, PPO_COLUMNS, SHIELD_COLUMNS, Run, TimedJit, progress)
+
+    resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
+    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
+    run = Run(args, run_name, columns, {"gym_id": spec.gym_id})
+
+    # -- Environment set-up ------------------------------------------------------------------
+    E, K = args.num_envs, (args.n_max_samp if args.shield else 1)
+    T = args.steps_per_epoch // E
+    N = T * E
+    envs = make_vector_env(spec.gym_id, E, args.penalty, verbose=False)
+    obs_dim = envs.single_observation_space.shape[0]
+    action_dim = envs.single_action_space.shape[0]
+    low = jnp.asarray(envs.single_action_space.low, jnp.float32)
+    high = jnp.asarray(envs.single_action_space.high, jnp.float32)
+    eval_envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False) if args.eval_every else None
+    shield = AdaptiveShield(obs_dim, action_dim=action_dim, epsilon=args.epsilon, n_estimators=args.shield_trees,
+                            memory_cap=args.shield_memory, seed=args.seed, max_depth=args.shield_max_depth,
+                            feature_names=list(spec.obs_names))
+
+    # -- Networks --------------------------------------------------------------------------------
+    actor = GaussianActor(action_dim, args.hidden, args.init_log_std)
+    critic = MLP(1, args.hidden, head_scale=1.0)
+    key = jax.random.PRNGKey(args.seed)
+    key, actor_key, critic_key = jax.random.split(key, 3)
+    dummy = jnp.zeros((1, obs_dim))
+    make_tx = lambda lr: optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.adam(lr, eps=1e-5))
+    actor_state = TrainState.create(apply_fn=actor.apply, params=actor.init(actor_key, dummy), tx=make_tx(args.actor_lr))
+    critic_state = TrainState.create(apply_fn=critic.apply, params=critic.init(critic_key, dummy), tx=make_tx(args.critic_lr))
+    value_fn = lambda params, obs: critic.apply(params, obs)[..., 0]
+
+    def log_prob_entropy(params, obs, actions):
+        mean, log_std = actor.apply(params, obs)
+        return gaussian_log_prob(mean, log_std, actions), gaussian_entropy(log_std)
+
+    # -- Jitted functions ----------------------------------------------------------------------
+    def select_action(actor_params, critic_params, forest, obs, key, epsilon):
+        """One env step of Algo 1 L6-15 for all envs: draw K candidates from pi, evaluate the
+        compiled shield on all E * K [obs, clipped candidate] rows, execute the first allowed one
+        (fallback: the first)."""
+        mean, log_std = actor.apply(actor_params, obs)
+        key, sub = jax.random.split(key)
+        sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
+            mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, args.shield)
+        return sampled, executed, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
+
+    def policy_phase(actor_state, critic_state, batch, key):
+        """Algo 1 L29-33: PPO on EB. The actor minimises L^clip - beta_s S[pi]; the critic the value loss."""
+        def step(states, mb):
+            a_s, c_s = states
+
+            def actor_loss(params):
+                logp, ent = log_prob_entropy(params, mb["obs"], mb["actions"])
+                return ppo_policy_loss(logp, mb["logp"], mb["adv"], ent, jnp.ones_like(logp), args.clip_coef, args.ent_coef)
+
+            def critic_loss(params):
+                return 0.5 * ((value_fn(params, mb["obs"]) - mb["returns"]) ** 2).mean()
+
+            (_, (pg, ent, kl, cf)), g = jax.value_and_grad(actor_loss, has_aux=True)(a_s.params)
+            v_loss, gv = jax.value_and_grad(critic_loss)(c_s.params)
+            return (a_s.apply_gradients(grads=g), c_s.apply_gradients(grads=gv)), (pg, v_loss, ent, kl, cf)
+
+        batch = dict(batch, adv=(batch["adv"] - batch["adv"].mean()) / (batch["adv"].std() + 1e-8))
+        (actor_state, critic_state), key, m = minibatch_scan(
+            (actor_state, critic_state), batch, key, args.update_epochs, args.num_minibatches, step)
+        return actor_state, critic_state, key, m
+
+    def aux_phase(snapshot, critic_params, eb, ub, penalty, key):
+        """Algo 1 L34-38 (GUIDE 1.9): pi_aux starts as a copy of the actor and is trained with the
+        PPO loss on EB + UB. A UB sample is a one-step terminal transition with return PENALTY:
+        advantage PENALTY - V(s). Old log-probs come from the actor snapshot, of the actions as
+        sampled (unclipped); advantages are normalised jointly over the valid EB + UB rows. `ub`
+        is padded; `mask` marks real rows."""
+        obs = jnp.concatenate([eb["obs"], ub["obs"]])
+        actions = jnp.concatenate([eb["actions"], ub["actions"]])
+        mask = jnp.concatenate([jnp.ones(eb["obs"].shape[0]), ub["mask"]])
+        adv = jnp.concatenate([eb["adv"], penalty - value_fn(critic_params, ub["obs"])])
+        mean = masked_mean(adv, mask)
+        adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
+        old_logp, _ = log_prob_entropy(snapshot, obs, actions)
+        aux_state = TrainState.create(apply_fn=actor.apply, params=snapshot, tx=make_tx(args.aux_lr))
+
+        def step(a_s, mb):
+            def loss(params):
+                logp, ent = log_prob_entropy(params, mb["obs"], mb["actions"])
+                return ppo_policy_loss(logp, mb["old_logp"], mb["adv"], ent, mb["mask"], args.clip_coef, args.ent_coef)[0]
+
+            l, g = jax.value_and_grad(loss)(a_s.params)
+            return a_s.apply_gradients(grads=g), l
+
+        data = {"obs": obs, "actions": actions, "adv": adv, "old_logp": old_logp, "mask": mask}
+        aux_state, key, aux_loss = minibatch_scan(aux_state, data, key, args.aux_epochs, num_aux_minibatches(ub), step)
+        # How far pi_aux moved from the actor on the states where the shield intervened: KL(pi_aux || pi).
+        ub_kl = masked_mean(gaussian_kl(*actor.apply(aux_state.params, ub["obs"]), *actor.apply(snapshot, ub["obs"])),
+                            ub["mask"])
+        return aux_state.params, key, aux_loss, ub_kl
+
+    def num_aux_minibatches(ub):
+        return args.num_minibatches + ub["obs"].shape[0] // (N // args.num_minibatches)
+
+    def aux_update(snapshot, aux_params, obs, in_ub, key):
+        """Algo 1 L39-42 (GUIDE 1.10): minimise KL(target || pi) over the EB states, where target is
+        pi_aux on states that appear in UB and the pre-phase actor snapshot elsewhere, both frozen.
+        The log-std is shared by all states, so the UB states pull it towards pi_aux's in proportion."""
+        aux_mean, aux_log_std = actor.apply(aux_params, obs)
+        snap_mean, snap_log_std = actor.apply(snapshot, obs)
+        target = {"mean": jnp.where(in_ub[:, None] > 0, aux_mean, snap_mean),
+                  "log_std": jnp.where(in_ub[:, None] > 0, aux_log_std, snap_log_std)}
+        state = TrainState.create(apply_fn=actor.apply, params=snapshot, tx=make_tx(args.distill_lr))
+
+        def kl_to_target(params, obs, target):
+            return gaussian_kl(target["mean"], target["log_std"], *actor.apply(params, obs))
+
+        def step(s, mb):
+            l, g = jax.value_and_grad(lambda p: kl_to_target(p, mb["obs"], mb["target"]).mean())(s.params)
+            return s.apply_gradients(grads=g), l
+
+        state, key, loss = minibatch_scan(state, {"obs": obs, "target": target}, key, args.distill_epochs,
+                                          args.num_minibatches, step)
+        kl = kl_to_target(state.params, obs, target)
+        return state.params, key, loss, masked_mean(kl, in_ub), masked_mean(kl, 1.0 - in_ub)
+
+    def greedy_action(actor_params, obs):
+        """Evaluation: the mean action, clipped to the action space."""
+        return jnp.clip(actor.apply(actor_params, obs)[0], low, high)
+
+    select_action, policy_phase, aux_phase, aux_update, greedy_action = (
+        TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action))
+    value_jit = TimedJit(value_fn)
+    gae_jit = TimedJit(partial(gae, gamma=args.gamma, lam=args.gae_lambda))
+    jitted = (select_action, policy_phase, aux_phase, aux_update, greedy_action, value_jit, gae_jit)
+    compile_seconds = lambda: sum(f.compile_seconds for f in jitted)
+
+    def evaluate(actor_params, seed):
+        """The actor alone, its mean action, no shield: `eval_episodes` episodes, one per eval env."""
+        obs, _ = eval_envs.reset(seed=seed)
+        n = args.eval_episodes
+        returns, finished, failed = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
+        while not finished.all():
+            obs, r, term, trunc, info = eval_envs.step(np.asarray(greedy_action(actor_params, obs)))
+            unsafe, _ = step_outcome(info, n)
+            returns += np.where(finished, 0.0, r)
+            failed |= unsafe & ~finished
+            finished |= term | trunc
+        return float(returns.mean()), float(failed.mean())
+
+    # -- Buffers, reused every epoch (static shapes) -------------------------------------------
+    eb_obs = np.zeros((T, E, obs_dim), np.float32)
+    eb_actions = np.zeros((T, E, action_dim), np.float32)  # as sampled (unclipped), for the log-prob
+    eb_logp = np.zeros((T, E), np.float32)
+    eb_values = np.zeros((T, E), np.float32)
+    eb_rewards = np.zeros((T, E), np.float32)
+    eb_terminated = np.zeros((T, E), np.float32)
+    eb_dones = np.zeros((T, E), np.float32)
+    eb_next_values = np.zeros((T, E), np.float32)
+    eb_failed = np.zeros((T, E), bool)
+    cand_buf = np.zeros((T, E, K, action_dim), np.float32)  # candidates as sampled (unclipped)
+    blocked_buf = np.zeros((T, E, K), bool)
+    epsilon = np.float32(args.epsilon)
+
+    obs, _ = envs.reset(seed=args.seed)
+    ep_return, ep_length = np.zeros(E), np.zeros(E, np.int64)
+    global_step = cum_episodes = cum_failures = episodes_since_fit = 0
+    start = time.perf_counter()
+    bar = progress(args.epochs, args.quiet, f"PSPO {spec.gym_id}")
+
+    for epoch in range(1, args.epochs + 1):  # L1; EB and UB (L2-3) are the buffers above, overwritten
+        epoch_start, compile_before = time.perf_counter(), compile_seconds()
+        ep_returns, ep_lengths, n_failures, n_fallbacks, fit_seconds = [], [], 0, 0, 0.0
+
+        # -- Data collection phase (L4-28) ----------------------------------------------------
+        for t in range(T):
+            sampled, executed, logp, value, cands, blocked, fallback, key = select_action(
+                actor_state.params, critic_state.params, shield.arrays, obs, key, epsilon)
+            executed = np.asarray(executed)
+            next_obs, reward, terminated, truncated, info = envs.step(executed)  # L16: the clipped action
+            unsafe, has_final = step_outcome(info, E)
+            done = terminated | truncated
+            eb_obs[t], eb_actions[t], eb_logp[t], eb_values[t] = obs, sampled, logp, value
+            eb_rewards[t], eb_terminated[t], eb_dones[t], eb_failed[t] = reward, terminated, done, unsafe
+            cand_buf[t], blocked_buf[t] = cands, blocked
+            n_fallbacks += int(np.asarray(fallback).sum())
+            if truncated.any():  # time limit: bootstrap from V(final_obs), never a failure (GUIDE 1.6)
+                final = np.stack([info["final_obs"][i] if has_final[i] else next_obs[i] for i in range(E)])
+                eb_next_values[t] = np.where(truncated, np.asarray(value_jit(critic_state.params, final)), 0.0)
+            else:
+                eb_next_values[t] = 0.0
+            if args.shield:  # L20 / L24: every executed (s, a), the action clipped as the env saw it, with its label
+                shield.record(obs, executed, unsafe)
+            ep_return += reward
+            ep_length += 1
+            for i in np.flatnonzero(done):
+                ep_returns.append(ep_return[i])
+                ep_lengths.append(ep_length[i])
+            ep_return[done], ep_length[done] = 0.0, 0
+            n_failures += int(unsafe.sum())
+            episodes_since_fit += int(done.sum())
+            obs = next_obs
+            if args.shield and episodes_since_fit >= args.n_ss_update:  # L26-27
+                fit_seconds += shield.fit()["seconds"]
+                episodes_since_fit = 0
+        global_step += N
+        collect_end = time.perf_counter()
+
+        # V of the true next state: the next row's value, or V(final_obs) where an episode ended.
+        last_values = np.asarray(value_jit(critic_state.params, obs))
+        next_values = np.concatenate([eb_values[1:], last_values[None]])
+        next_values = np.where(eb_dones > 0, eb_next_values, next_values)
+        adv, returns = gae_jit(jnp.asarray(eb_rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
+                               jnp.asarray(eb_terminated), jnp.asarray(eb_dones))
+
+        # -- Actor-critic training phase (L29-33) ---------------------------------------------
+        flat = lambda x: jnp.asarray(x.reshape(N, *x.shape[2:]))
+        batch = {"obs": flat(eb_obs), "actions": flat(eb_actions), "logp": flat(eb_logp), "adv": adv.reshape(N),
+                 "returns": returns.reshape(N)}
+        actor_state, critic_state, key, (pg_loss, v_loss, entropy, approx_kl, clip_frac) = policy_phase(
+            actor_state, critic_state, batch, key)
+
+        # -- Unsafe buffer UB: blocked candidates (L12) and failures (L18), penalty as return --
+        # Actions as sampled (unclipped): the aux phase's PPO loss takes their log-prob.
+        ti, ei, ki = np.nonzero(blocked_buf)
+        tf, ef = np.nonzero(eb_failed)
+        ub_obs = np.concatenate([eb_obs[ti, ei], eb_obs[tf, ef]])
+        ub_actions = np.concatenate([cand_buf[ti, ei, ki], eb_actions[tf, ef]])
+        n_ub = len(ub_obs)
+        aux_row = {}
+        if args.aux and n_ub > 0:
+            # -- Auxiliary policy training (L34-38) and AuxUpdate (L39-42) --------------------
+            mb = N // args.num_minibatches
+            capacity = mb * 2 ** int(np.ceil(np.log2(max(n_ub / mb, 1.0))))  # padded; few distinct shapes
+            pad = capacity - n_ub
+            ub = {"obs": jnp.asarray(np.concatenate([ub_obs, np.zeros((pad, obs_dim), np.float32)])),
+                  "actions": jnp.asarray(np.concatenate([ub_actions, np.zeros((pad, action_dim), np.float32)])),
+                  "mask": jnp.asarray(np.concatenate([np.ones(n_ub), np.zeros(pad)]).astype(np.float32))}
+            snapshot = actor_state.params
+            aux_params, key, aux_loss, aux_kl = aux_phase(snapshot, critic_state.params, batch, ub,
+                                                          np.float32(args.penalty), key)
+            in_ub = (blocked_buf.any(axis=2) | eb_failed).reshape(N).astype(np.float32)
+            new_params, key, distill_loss, kl_ub, kl_eb = aux_update(snapshot, aux_params, batch["obs"],
+                                                                     jnp.asarray(in_ub), key)
+            actor_state = actor_state.replace(params=new_params)
+            aux_row = {"aux_loss": float(aux_loss), "aux_kl": float(aux_kl), "distill_loss": float(distill_loss),
+                       "distill_kl_ub": float(kl_ub), "distill_kl_eb": float(kl_eb)}
+        jax.block_until_ready(actor_state.params)
+        end = time.perf_counter()
+        epoch_compile = compile_seconds() - compile_before
+
+        cum_episodes += len(ep_returns)
+        cum_failures += n_failures
+        row = {
+            "epoch": epoch, "global_step": global_step, "episodes": len(ep_returns), "failures": n_failures,
+            "cumulative_episodes": cum_episodes, "cumulative_failures": cum_failures,
+            "episodic_return": float(np.mean(ep_returns)) if ep_returns else None,
+            "episodic_length": float(np.mean(ep_lengths)) if ep_lengths else None,
+            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": end - start,
+            "collect_seconds": collect_end - epoch_start, "update_seconds": end - collect_end,
+            "compile_seconds": epoch_compile,
+            "blocked_candidates": int(blocked_buf.sum()), "fallbacks": n_fallbacks, "unsafe_buffer_size": n_ub,
+            "shield_memory": shield.n_safe + shield.n_unsafe, "shield_unsafe_samples": shield.n_unsafe,
+            "shield_fits": shield.n_fits, "shield_fit_seconds": fit_seconds,
+            "policy_loss": float(pg_loss), "value_loss": float(v_loss), "entropy": float(entropy),
+            "approx_kl": float(approx_kl), "clip_fraction": float(clip_frac), **aux_row,
+        }
+        if args.eval_every and (epoch % args.eval_every == 0 or epoch == args.epochs):
+            row["eval_return"], row["eval_failure_rate"] = evaluate(actor_state.params, args.seed + 10_000 + epoch)
+        run.log(row)
+        bar.set_postfix(ret=f"{row['episodic_return'] or float('nan'):.1f}", failures=cum_failures, sps=f"{row['sps']:.0f}")
+        bar.update(1)
+    bar.close()
+
+    # -- Save the final actor (mean network and log-std), critic and shield, and the shield's rules
+    from flax import serialization
+
+    with open(run.path("actor.msgpack"), "wb") as f:
+        f.write(serialization.to_bytes(actor_state.params))
+    with open(run.path("critic.msgpack"), "wb") as f:
+        f.write(serialization.to_bytes(critic_state.params))
+    shield.save(run.path("shield.pkl"))
+    with open(run.path("shield_rules.txt"), "w") as f:
+        f.write(shield.rules())
+    run.close()
+    envs.close()
+    if eval_envs is not None:
+        eval_envs.close()
+    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {time.perf_counter() - start:.1f} s",
+          file=sys.stderr)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        env_spec = validate(args)
+    except ArgumentError as e:
+        from shield.runs import fail
+
+        fail(str(e))
+    main(args, env_spec)

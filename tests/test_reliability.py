@@ -1,0 +1,184 @@
+"""Checkpoints and resume, the non-finite guard, and bad input for every training script."""
+
+import csv
+import glob
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from shield.runs import TIMING_COLUMNS
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV = {**os.environ, "WANDB_MODE": "offline"}
+
+# script -> (an env it accepts, an env of the other action space, its small smoke flags)
+PSPO = {
+    "pspo_discrete.py": ("CartPole-v1", "InvertedPendulum-v2",
+                         ["--steps-per-epoch", "200", "--num-envs", "4", "--shield-trees", "10", "--epsilon", "0.5",
+                          "--n-ss-update", "5", "--eval-every", "2", "--eval-episodes", "2"]),
+}
+SCRIPTS = dict(PSPO)
+
+
+def cmd(script, *flags):
+    return [sys.executable, os.path.join(ROOT, script), "--quiet", *flags]
+
+
+def rows_of(run_dir):
+    with open(os.path.join(run_dir, "metrics.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+def untimed(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+def check_continuity(rows, epochs):
+    assert [int(r["epoch"]) for r in rows] == list(range(1, epochs + 1))
+    steps = int(rows[0]["global_step"])
+    cum_e = cum_f = 0
+    for i, r in enumerate(rows):
+        assert int(r["global_step"]) == steps * (i + 1)
+        cum_e += int(r["episodes"])
+        cum_f += int(r["failures"])
+        assert (int(r["cumulative_episodes"]), int(r["cumulative_failures"])) == (cum_e, cum_f)
+
+
+@pytest.mark.parametrize("script", sorted(PSPO))
+def test_kill_and_resume_continues_the_run(tmp_path, script):
+    env_id, _, small = PSPO[script]
+    flags = ["--env-id", env_id, *small, "--epochs", "5", "--checkpoint-every", "2"]
+    full = subprocess.run(cmd(script, *flags, "--output-dir", str(tmp_path / "full")), capture_output=True, text=True,
+                          cwd=ROOT, env=ENV, timeout=600)
+    assert full.returncode == 0, full.stderr
+    (full_dir,) = glob.glob(str(tmp_path / "full" / "*"))
+
+    # Hard kill once epoch 3 is logged: the checkpoint is from epoch 2, the row of epoch 3 must go.
+    proc = subprocess.Popen(cmd(script, *flags, "--output-dir", str(tmp_path / "cut")), cwd=ROOT, env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        dirs = glob.glob(str(tmp_path / "cut" / "*"))
+        if dirs and os.path.exists(os.path.join(dirs[0], "metrics.csv")) and len(rows_of(dirs[0])) >= 3:
+            break
+        time.sleep(0.1)
+    proc.kill()
+    proc.wait()
+    (cut_dir,) = glob.glob(str(tmp_path / "cut" / "*"))
+    with open(os.path.join(cut_dir, "checkpoint.pkl"), "rb") as f:
+        saved = pickle.load(f)
+    assert saved["epoch"] == 2
+
+    resumed = subprocess.run(cmd(script, "--resume", cut_dir), capture_output=True, text=True, cwd=ROOT, env=ENV,
+                             timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "continuing at epoch 3" in resumed.stderr
+    rows, reference = rows_of(cut_dir), rows_of(full_dir)
+    check_continuity(rows, 5)
+    # Up to the checkpoint the run is the uninterrupted one; the counters then continue from it.
+    assert untimed(rows[:2]) == untimed(reference[:2])
+    assert int(rows[2]["cumulative_episodes"]) == int(reference[1]["cumulative_episodes"]) + int(rows[2]["episodes"])
+    # The resumed run started from exactly the saved parameters and shield.
+    with open(os.path.join(cut_dir, "checkpoint.pkl"), "rb") as f:
+        final = pickle.load(f)
+    assert final["epoch"] == 5 and final["args"]["seed"] == saved["args"]["seed"]
+    assert final["shield"].n_unsafe >= saved["shield"].n_unsafe
+    # Resuming a finished run does nothing, successfully.
+    again = subprocess.run(cmd(script, "--resume", cut_dir), capture_output=True, text=True, cwd=ROOT, env=ENV)
+    assert again.returncode == 0 and "already finished" in again.stderr
+    assert len(rows_of(cut_dir)) == 5
+
+
+@pytest.mark.parametrize("script", sorted(PSPO))
+def test_sigterm_checkpoints_after_the_epoch(tmp_path, script):
+    env_id, _, small = PSPO[script]
+    flags = ["--env-id", env_id, *small, "--epochs", "50", "--checkpoint-every", "0"]
+    proc = subprocess.Popen(cmd(script, *flags, "--output-dir", str(tmp_path)), cwd=ROOT, env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        dirs = glob.glob(str(tmp_path / "*"))
+        if dirs and os.path.exists(os.path.join(dirs[0], "metrics.csv")) and len(rows_of(dirs[0])) >= 1:
+            break
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert "--resume" in err and "Traceback" not in err
+    (run_dir,) = glob.glob(str(tmp_path / "*"))
+    with open(os.path.join(run_dir, "checkpoint.pkl"), "rb") as f:
+        saved = pickle.load(f)
+    rows = rows_of(run_dir)
+    assert saved["epoch"] == len(rows) and len(rows) < 50
+    assert not glob.glob(os.path.join(run_dir, "*.tmp"))
+
+
+def test_non_finite_loss_stops_with_checkpoint(tmp_path, monkeypatch):
+    import jax.numpy as jnp
+    import tyro
+
+    import pspo_discrete as pd
+
+    # A PPO loss that turns NaN: the guard must name the phase and epoch and keep a good checkpoint.
+    real = pd.ppo_policy_loss
+    monkeypatch.setattr(pd, "ppo_policy_loss", lambda *a: (lambda l, aux: (l * jnp.nan, aux))(*real(*a)))
+    args = tyro.cli(pd.Args, args=["--steps-per-epoch", "64", "--num-envs", "2", "--epochs", "2", "--quiet",
+                                   "--eval-every", "0", "--output-dir", str(tmp_path)])
+    spec = pd.validate(args)
+    with pytest.raises(pd.NonFinite, match="non-finite policy phase .* at epoch 1"):
+        pd.main(args, spec)
+    (run_dir,) = glob.glob(str(tmp_path / "*"))
+    with open(os.path.join(run_dir, "checkpoint.pkl"), "rb") as f:
+        saved = pickle.load(f)
+    assert saved["epoch"] == 0
+    assert all(bool(jnp.isfinite(x).all()) for x in __import__("jax").tree.leaves(saved["actor"]["params"]))
+
+
+def _bad_inputs(script, tmp_path):
+    env_id, other_env, _ = SCRIPTS[script]
+    not_a_run = tmp_path / "not_a_run"
+    not_a_run.mkdir()
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    for name in ("metrics.csv", "config.json"):
+        (foreign / name).write_text("epoch\n")
+    with open(foreign / "checkpoint.pkl", "wb") as f:
+        pickle.dump({"script": "some_other_script", "version": 1}, f)
+    garbage = tmp_path / "garbage"
+    garbage.mkdir()
+    for name in ("metrics.csv", "config.json"):
+        (garbage / name).write_text("epoch\n")
+    (garbage / "checkpoint.pkl").write_bytes(b"not a pickle")
+    a_file = tmp_path / "a_file"  # an output dir below a file cannot be created, even by root
+    a_file.write_text("")
+    return [
+        (["--epochs", "0"], "--epochs"),
+        (["--steps-per-epoch", "-5"], "--steps-per-epoch"),
+        (["--seed", "x"], None),  # tyro's own message
+        (["--env-id", "NoSuchEnv-v9"], "supported"),
+        (["--env-id", other_env], "use "),
+        (["--resume", str(tmp_path / "missing")], "not a directory"),
+        (["--resume", str(not_a_run)], "checkpoint"),
+        (["--resume", str(foreign)], "some_other_script"),
+        (["--resume", str(garbage)], "cannot read"),
+        (["--output-dir", str(a_file / "sub")], "not writable"),
+    ]
+
+
+@pytest.mark.parametrize("script", sorted(SCRIPTS))
+def test_bad_input_table(tmp_path, script):
+    for flags, message in _bad_inputs(script, tmp_path):
+        out = tmp_path / "out"
+        extra = [] if "--output-dir" in flags else ["--output-dir", str(out)]
+        proc = subprocess.run(cmd(script, *flags, *extra), capture_output=True, text=True, cwd=ROOT, env=ENV)
+        assert proc.returncode != 0, (flags, proc.stderr)
+        assert "Traceback" not in proc.stderr, (flags, proc.stderr)
+        if message is not None:
+            lines = [l for l in proc.stderr.splitlines() if l.strip()]
+            assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], (flags, proc.stderr)
+        assert not out.exists(), flags
