@@ -12,8 +12,6 @@ of the auxiliary policy into the actor (L39-42).
 
 from __future__ import annotations
 
-import dataclasses
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -25,10 +23,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import tyro
+from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield.runs import ArgumentError
+from shield import AdaptiveShield, UnknownEnvError, forest_predict, make_vector_env, resolve_env, step_outcome
+from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError, NonFiniteError, Run,
+                         TimedJit, check_finite, check_output_dir, cli_main, progress, require, to_host)
 
 
 @dataclass
@@ -121,9 +121,6 @@ class Args:
 
 def validate(args: Args):
     """Resolve the per-environment defaults and check every value before anything is written."""
-    from shield import UnknownEnvError, resolve_env
-    from shield.runs import check_output_dir, require
-
     try:
         spec = resolve_env(args.env_id, verbose=False)  # the mapping line comes after validation
     except UnknownEnvError as e:
@@ -244,36 +241,11 @@ def minibatch_scan(state, data, key, epochs, num_minibatches, step):
     return state, key, jax.tree.map(jnp.mean, metrics)
 
 
-def resume_args(args: Args, checkpoint: dict) -> Args:
-    """The saved arguments of the run being resumed; from the command line only --epochs (to
-    extend the run) and --quiet."""
-    saved = Args(**checkpoint["args"])
-    return dataclasses.replace(saved, resume=args.resume, quiet=args.quiet,
-                               epochs=saved.epochs if args.epochs is None else args.epochs)
-
-
-def all_finite(tree):
-    return jnp.all(jnp.array([jnp.isfinite(x).all() for x in jax.tree.leaves(tree)]))
-
-
-class NonFinite(Exception):
-    pass
-
-
 def main(args: Args, spec, checkpoint: dict | None = None) -> None:
-    from shield import AdaptiveShield, forest_predict, make_vector_env, resolve_env, step_outcome
-    from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, PPO_COLUMNS, SHIELD_COLUMNS, GracefulStop, Run, TimedJit,
-                             progress, save_checkpoint)
-
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
     columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
-    if checkpoint is None:
-        run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run = Run(args, run_name, columns, {"gym_id": spec.gym_id})
-    else:
-        run_name = checkpoint["run_name"]
-        run = Run(args, run_name, columns, resume_dir=args.resume, resume_epoch=checkpoint["epoch"],
-                  wandb_id=checkpoint.get("wandb_id"))
+    run = Run(args, "pspo_discrete", f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}", columns,
+              {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Environment set-up ------------------------------------------------------------------
     E, K = args.num_envs, (args.n_max_samp if args.shield else 1)
@@ -420,25 +392,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     blocked_buf = np.zeros((T, E, K), bool)
     epsilon = np.float32(args.epsilon)
 
-    # -- Checkpoints: everything needed to continue (the envs restart their episodes) ----------
-    def write_checkpoint(epoch, actor_state, critic_state, key, counters):
-        save_checkpoint(run.dir, {
-            "script": "pspo_discrete", "gym_id": spec.gym_id, "args": dataclasses.asdict(args), "run_name": run_name,
-            "epoch": epoch, "counters": counters, "wall_time": time.perf_counter() - start, "wandb_id": run.wandb_id,
-            "actor": jax.device_get({"params": actor_state.params, "opt_state": actor_state.opt_state, "step": actor_state.step}),
-            "critic": jax.device_get({"params": critic_state.params, "opt_state": critic_state.opt_state, "step": critic_state.step}),
-            "key": np.asarray(key), "shield": shield})
-
-    start = time.perf_counter()
+    # -- Resume: the checkpoint holds everything but the envs, which start fresh episodes ------
     first_epoch, reset_seed = 1, args.seed
     counters = {"global_step": 0, "cumulative_episodes": 0, "cumulative_failures": 0, "episodes_since_fit": 0}
     if checkpoint is not None:
-        actor_state = actor_state.replace(**checkpoint["actor"])
-        critic_state = critic_state.replace(**checkpoint["critic"])
-        key, shield, counters = jnp.asarray(checkpoint["key"]), checkpoint["shield"], dict(checkpoint["counters"])
+        saved = checkpoint["state"]
+        actor_state, critic_state = actor_state.replace(**saved["actor"]), critic_state.replace(**saved["critic"])
+        key, shield, counters = jnp.asarray(saved["key"]), saved["shield"], checkpoint["counters"]
         first_epoch = checkpoint["epoch"] + 1
         reset_seed = args.seed + 7919 * first_epoch  # fresh episodes, distinct from the first run's
-        start -= checkpoint["wall_time"]
         print(f"[resume] {run.dir}: continuing at epoch {first_epoch} of {args.epochs}; "
               "the episodes in progress at the checkpoint start again", file=sys.stderr)
     global_step, cum_episodes, cum_failures, episodes_since_fit = (
@@ -446,23 +408,23 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         counters["episodes_since_fit"])
     obs, _ = envs.reset(seed=reset_seed)
     ep_return, ep_length = np.zeros(E), np.zeros(E, np.int64)
-    stop = GracefulStop()
-    finite = TimedJit(all_finite)
     bar = progress(args.epochs, args.quiet, f"PSPO {spec.gym_id}")
     bar.update(first_epoch - 1)
 
     for epoch in range(first_epoch, args.epochs + 1):  # L1; EB and UB (L2-3) are the buffers above, overwritten
         epoch_start, compile_before = time.perf_counter(), compile_seconds()
-        good = (actor_state, critic_state, key, {"global_step": global_step, "cumulative_episodes": cum_episodes,
-                                                 "cumulative_failures": cum_failures,
-                                                 "episodes_since_fit": episodes_since_fit})
+        good_counters = {"global_step": global_step, "cumulative_episodes": cum_episodes,
+                         "cumulative_failures": cum_failures, "episodes_since_fit": episodes_since_fit}
+        good_state = {"actor": to_host(actor_state), "critic": to_host(critic_state), "key": np.asarray(key),
+                      "shield": shield}
 
-        def check_finite(phase, *values, params=()):
-            if all(np.isfinite(float(v)) for v in values) and all(bool(finite(p)) for p in params):
-                return
-            write_checkpoint(epoch - 1, *good)
-            raise NonFinite(f"non-finite {phase} at epoch {epoch}; the last good state (epoch {epoch - 1}) "
-                            f"is checkpointed in {run.dir}")
+        def guard(phase, values=(), trees=()):
+            """Stop on a non-finite loss or parameter, checkpointing the state the epoch started from."""
+            try:
+                check_finite(phase, epoch, values, trees)
+            except NonFiniteError:
+                run.save_checkpoint(epoch - 1, good_counters, **good_state)
+                raise
 
         ep_returns, ep_lengths, n_failures, n_fallbacks, fit_seconds = [], [], 0, 0, 0.0
 
@@ -513,8 +475,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                  "returns": returns.reshape(N)}
         actor_state, critic_state, key, (pg_loss, v_loss, entropy, approx_kl, clip_frac) = policy_phase(
             actor_state, critic_state, batch, key)
-        check_finite("policy phase (PPO loss or parameters)", pg_loss, v_loss,
-                     params=(actor_state.params, critic_state.params))
+        guard("policy phase (PPO loss or parameters)", (pg_loss, v_loss), (actor_state.params, critic_state.params))
 
         # -- Unsafe buffer UB: blocked candidates (L12) and failures (L18), penalty as return --
         ti, ei, ki = np.nonzero(blocked_buf)
@@ -534,11 +495,11 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             snapshot = actor_state.params
             aux_params, key, aux_loss, aux_kl = aux_phase(snapshot, critic_state.params, batch, ub,
                                                           np.float32(args.penalty), key)
-            check_finite("aux phase (loss or aux parameters)", aux_loss, params=(aux_params,))
+            guard("aux phase (loss or aux parameters)", (aux_loss,), (aux_params,))
             in_ub = (blocked_buf.any(axis=2) | eb_failed).reshape(N).astype(np.float32)
             new_params, key, distill_loss, kl_ub, kl_eb = aux_update(snapshot, aux_params, batch["obs"],
                                                                      jnp.asarray(in_ub), key)
-            check_finite("AuxUpdate (distillation loss or actor parameters)", distill_loss, params=(new_params,))
+            guard("AuxUpdate (distillation loss or actor parameters)", (distill_loss,), (new_params,))
             actor_state = actor_state.replace(params=new_params)
             aux_row = {"aux_loss": float(aux_loss), "aux_kl": float(aux_kl), "distill_loss": float(distill_loss),
                        "distill_kl_ub": float(kl_ub), "distill_kl_eb": float(kl_eb)}
@@ -553,7 +514,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             "cumulative_episodes": cum_episodes, "cumulative_failures": cum_failures,
             "episodic_return": float(np.mean(ep_returns)) if ep_returns else None,
             "episodic_length": float(np.mean(ep_lengths)) if ep_lengths else None,
-            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": end - start,
+            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": run.elapsed(),
             "collect_seconds": collect_end - epoch_start, "update_seconds": end - collect_end,
             "compile_seconds": epoch_compile,
             "blocked_candidates": int(blocked_buf.sum()), "fallbacks": n_fallbacks, "unsafe_buffer_size": n_ub,
@@ -565,23 +526,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         if args.eval_every and (epoch % args.eval_every == 0 or epoch == args.epochs):
             row["eval_return"], row["eval_failure_rate"] = evaluate(actor_state.params, args.seed + 10_000 + epoch)
         run.log(row)
-        bar.set_postfix(ret=f"{row['episodic_return'] or float('nan'):.1f}", failures=cum_failures, sps=f"{row['sps']:.0f}")
+        bar.set_postfix(ret=f"{np.mean(ep_returns) if ep_returns else float('nan'):.1f}", failures=cum_failures,
+                        sps=f"{row['sps']:.0f}")
         bar.update(1)
-        if stop.requested or epoch == args.epochs or (args.checkpoint_every and epoch % args.checkpoint_every == 0):
-            write_checkpoint(epoch, actor_state, critic_state, key, {
-                "global_step": global_step, "cumulative_episodes": cum_episodes, "cumulative_failures": cum_failures,
-                "episodes_since_fit": episodes_since_fit})
-        if stop.requested:
-            bar.close()
-            run.close()
-            print(f"stopped after epoch {epoch}; continue with: python pspo_discrete.py --resume {run.dir}",
-                  file=sys.stderr)
-            sys.exit(130)
+        run.end_epoch(epoch, {"global_step": global_step, "cumulative_episodes": cum_episodes,
+                              "cumulative_failures": cum_failures, "episodes_since_fit": episodes_since_fit},
+                      actor=to_host(actor_state), critic=to_host(critic_state), key=np.asarray(key), shield=shield)
     bar.close()
 
     # -- Save the final actor, critic and shield, and the shield's rules ------------------------
-    from flax import serialization
-
     with open(run.path("actor.msgpack"), "wb") as f:
         f.write(serialization.to_bytes(actor_state.params))
     with open(run.path("critic.msgpack"), "wb") as f:
@@ -591,37 +544,11 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         f.write(shield.rules())
     run.close()
     envs.close()
-    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {time.perf_counter() - start:.1f} s",
+    if eval_envs is not None:
+        eval_envs.close()
+    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {run.elapsed():.1f} s",
           file=sys.stderr)
 
 
-def parse(argv=None):
-    """Command line -> (args, env spec, checkpoint or None); bad input raises ArgumentError."""
-    from shield.runs import load_checkpoint
-
-    args = tyro.cli(Args, args=argv)
-    checkpoint = None
-    if args.resume is not None:
-        checkpoint = load_checkpoint(args.resume, "pspo_discrete")
-        args = resume_args(args, checkpoint)
-    return args, validate(args), checkpoint
-
-
 if __name__ == "__main__":
-    from shield.runs import fail
-
-    try:
-        args, env_spec, checkpoint = parse()
-    except ArgumentError as e:
-        fail(str(e))
-    if checkpoint is not None and checkpoint["epoch"] >= args.epochs:
-        print(f"{args.resume}: already finished ({checkpoint['epoch']} of {args.epochs} epochs)", file=sys.stderr)
-        sys.exit(0)
-    try:
-        main(args, env_spec, checkpoint)
-    except NonFinite as e:
-        fail(str(e), code=3)
-    except KeyboardInterrupt:
-        fail("interrupted; the last checkpoint in the run directory is intact", code=130)
-    except OSError as e:  # e.g. a full disk: checkpoints are written atomically, the last one is intact
-        fail(f"{e.strerror or e}: {e.filename or ''}", code=1)
+    cli_main(Args, "pspo_discrete", validate, main)

@@ -62,6 +62,18 @@ def check_output_dir(output_dir: str) -> None:
     require(os.path.isdir(probe) and os.access(probe, os.W_OK), f"--output-dir {output_dir!r} is not writable")
 
 
+def _unique_dir(path: str) -> str:
+    """Create `path`, or `path_2`, `path_3`, ... when runs started in the same second collide."""
+    candidate, n = path, 1
+    while True:
+        try:
+            os.makedirs(candidate, exist_ok=False)
+            return candidate
+        except FileExistsError:
+            n += 1
+            candidate = f"{path}_{n}"
+
+
 def _atomic_write(path: str, data: bytes) -> None:
     """Write to a temporary file, then rename: a crash or a full disk never leaves half a file."""
     tmp = f"{path}.tmp"
@@ -110,6 +122,72 @@ def load_checkpoint(run_dir: str, script: str) -> dict:
     return payload
 
 
+class StopRequested(Exception):
+    pass
+
+
+class NonFiniteError(Exception):
+    pass
+
+
+def check_finite(phase: str, epoch: int, values=(), trees=()) -> None:
+    """Raise NonFiniteError naming the phase and epoch if a loss or a parameter is not finite."""
+    import jax
+    import numpy as np
+
+    ok = all(np.isfinite(float(v)) for v in values) and all(
+        bool(np.isfinite(np.asarray(x)).all()) for t in trees for x in jax.tree.leaves(t))
+    if not ok:
+        raise NonFiniteError(f"non-finite {phase} at epoch {epoch}")
+
+
+def to_host(train_state) -> dict:
+    """The checkpointable part of a flax TrainState (its apply_fn and tx are rebuilt by the script)."""
+    import jax
+
+    return jax.device_get({"params": train_state.params, "opt_state": train_state.opt_state, "step": train_state.step})
+
+
+def parse(args_class, script: str, validate, argv=None):
+    """Command line -> (args, env spec, checkpoint or None). With --resume the run's saved
+    arguments are used; from the command line only --epochs (to extend the run) and --quiet.
+    Bad input raises ArgumentError."""
+    import tyro
+
+    args = tyro.cli(args_class, args=argv)
+    checkpoint = None
+    if args.resume is not None:
+        checkpoint = load_checkpoint(args.resume, script)
+        saved = args_class(**checkpoint["args"])
+        args = dataclasses.replace(saved, resume=args.resume, quiet=args.quiet,
+                                   epochs=saved.epochs if args.epochs is None else args.epochs)
+    return args, validate(args), checkpoint
+
+
+def cli_main(args_class, script: str, validate, main) -> None:
+    """The scripts' entry point. Everything a user can cause or meet ends in one line on stderr
+    and a non-zero exit, never a traceback: bad input (2), a non-finite loss (3), an interruption
+    (130, after a checkpoint), an OS error such as a full disk (1; checkpoints are atomic)."""
+    try:
+        args, spec, checkpoint = parse(args_class, script, validate)
+    except ArgumentError as e:
+        fail(str(e))
+    if checkpoint is not None and checkpoint["epoch"] >= args.epochs:
+        print(f"{args.resume}: already finished ({checkpoint['epoch']} of {args.epochs} epochs)", file=sys.stderr)
+        sys.exit(0)
+    try:
+        main(args, spec, checkpoint)
+    except StopRequested as e:
+        print(e, file=sys.stderr)
+        sys.exit(130)
+    except NonFiniteError as e:
+        fail(f"{e}; the last good state is in the run directory's {CHECKPOINT_NAME}", code=3)
+    except KeyboardInterrupt:
+        fail("interrupted; the last checkpoint in the run directory is intact", code=130)
+    except OSError as e:
+        fail(f"{e.strerror or e}: {e.filename or ''}", code=1)
+
+
 class GracefulStop:
     """SIGINT / SIGTERM: the first asks the loop to stop after the current epoch (which is then
     checkpointed); a second one stops at once."""
@@ -142,12 +220,15 @@ class Run:
     metrics.csv keeps its rows up to that epoch (rows written after the checkpoint are dropped,
     so no epoch is duplicated) and new rows are appended."""
 
-    def __init__(self, args, run_name: str, columns: list[str], extra_config: dict | None = None,
-                 resume_dir: str | None = None, resume_epoch: int = 0, wandb_id: str | None = None):
-        self.dir = resume_dir or os.path.join(args.output_dir, run_name)
-        self.columns = columns
-        if resume_dir is None:
-            os.makedirs(self.dir, exist_ok=False)
+    def __init__(self, args, script: str, run_name: str, columns: list[str], extra_config: dict | None = None,
+                 checkpoint: dict | None = None):
+        self.args, self.script, self.columns = args, script, columns
+        self.stop = GracefulStop()
+        self.wall_offset = 0.0 if checkpoint is None else checkpoint["wall_time"]
+        wandb_id = None
+        if checkpoint is None:
+            self.dir = _unique_dir(os.path.join(args.output_dir, run_name))
+            run_name = os.path.basename(self.dir)
             self.config = {**dataclasses.asdict(args), **(extra_config or {}), "run_name": run_name,
                            "versions": package_versions(), "command": sys.argv}
             _atomic_write(self.path("config.json"), json.dumps(self.config, indent=2, default=str).encode())
@@ -155,6 +236,8 @@ class Run:
             self._csv = csv.DictWriter(self._csv_file, fieldnames=columns)
             self._csv.writeheader()
         else:
+            self.dir, run_name, wandb_id = args.resume, checkpoint["run_name"], checkpoint.get("wandb_id")
+            resume_epoch = checkpoint["epoch"]
             with open(self.path("config.json")) as f:
                 self.config = json.load(f)
             self.config.setdefault("resumed", []).append({"epoch": resume_epoch, "command": sys.argv,
@@ -176,11 +259,30 @@ class Run:
 
             self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, name=run_name,
                                     config=self.config, dir=self.dir, id=wandb_id, resume="allow")
+        self.run_name = run_name
         self.start = time.perf_counter()
 
-    @property
-    def wandb_id(self) -> str | None:
-        return self.wandb.id if self.wandb is not None else None
+    def elapsed(self) -> float:
+        """Wall time of the run, across resumes."""
+        return self.wall_offset + time.perf_counter() - self.start
+
+    def save_checkpoint(self, epoch: int, counters: dict, **state) -> None:
+        """Checkpoint the state at the end of `epoch` (network and optimizer states, keys, shield,
+        replay buffer: whatever the script passes) with the counters and the resolved arguments."""
+        save_checkpoint(self.dir, {
+            "script": self.script, "args": dataclasses.asdict(self.args), "run_name": self.run_name,
+            "epoch": epoch, "counters": dict(counters), "wall_time": self.elapsed(),
+            "wandb_id": self.wandb.id if self.wandb is not None else None, "state": state})
+
+    def end_epoch(self, epoch: int, counters: dict, **state) -> None:
+        """After logging `epoch`: checkpoint when due (every --checkpoint-every epochs, at the last
+        epoch, on a stop request), then stop if one was requested."""
+        every = self.args.checkpoint_every
+        if self.stop.requested or epoch == self.args.epochs or (every and epoch % every == 0):
+            self.save_checkpoint(epoch, counters, **state)
+        if self.stop.requested:
+            raise StopRequested(f"stopped after epoch {epoch}; continue with: "
+                                f"python {self.script}.py --resume {self.dir}")
 
     def path(self, name: str) -> str:
         return os.path.join(self.dir, name)

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from shield.runs import TIMING_COLUMNS
+from shield.runs import TIMING_COLUMNS, ArgumentError, NonFiniteError, parse
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "WANDB_MODE": "offline"}
@@ -23,6 +23,16 @@ PSPO = {
                           "--n-ss-update", "5", "--eval-every", "2", "--eval-episodes", "2"]),
 }
 SCRIPTS = dict(PSPO)
+
+
+def load_script(script):
+    """Import a training script as a module (its main() is not run)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(os.path.basename(script)[:-3], os.path.join(ROOT, script))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def cmd(script, *flags):
@@ -87,7 +97,7 @@ def test_kill_and_resume_continues_the_run(tmp_path, script):
     with open(os.path.join(cut_dir, "checkpoint.pkl"), "rb") as f:
         final = pickle.load(f)
     assert final["epoch"] == 5 and final["args"]["seed"] == saved["args"]["seed"]
-    assert final["shield"].n_unsafe >= saved["shield"].n_unsafe
+    assert final["state"]["shield"].n_unsafe >= saved["state"]["shield"].n_unsafe
     # Resuming a finished run does nothing, successfully.
     again = subprocess.run(cmd(script, "--resume", cut_dir), capture_output=True, text=True, cwd=ROOT, env=ENV)
     assert again.returncode == 0 and "already finished" in again.stderr
@@ -118,25 +128,28 @@ def test_sigterm_checkpoints_after_the_epoch(tmp_path, script):
     assert not glob.glob(os.path.join(run_dir, "*.tmp"))
 
 
-def test_non_finite_loss_stops_with_checkpoint(tmp_path, monkeypatch):
+@pytest.mark.parametrize("script", sorted(PSPO))
+def test_non_finite_loss_stops_with_checkpoint(tmp_path, monkeypatch, script):
+    import jax
     import jax.numpy as jnp
-    import tyro
 
-    import pspo_discrete as pd
-
-    # A PPO loss that turns NaN: the guard must name the phase and epoch and keep a good checkpoint.
-    real = pd.ppo_policy_loss
-    monkeypatch.setattr(pd, "ppo_policy_loss", lambda *a: (lambda l, aux: (l * jnp.nan, aux))(*real(*a)))
-    args = tyro.cli(pd.Args, args=["--steps-per-epoch", "64", "--num-envs", "2", "--epochs", "2", "--quiet",
-                                   "--eval-every", "0", "--output-dir", str(tmp_path)])
-    spec = pd.validate(args)
-    with pytest.raises(pd.NonFinite, match="non-finite policy phase .* at epoch 1"):
-        pd.main(args, spec)
+    module = load_script(script)
+    # A PPO loss that turns NaN in epoch 1: the guard must name the phase and the epoch, and leave
+    # the state the epoch started from (epoch 0, finite) as the checkpoint.
+    real = module.ppo_policy_loss
+    monkeypatch.setattr(module, "ppo_policy_loss", lambda *a: (lambda l, aux: (l * jnp.nan, aux))(*real(*a)))
+    env_id = PSPO[script][0]
+    args, spec, _ = parse(module.Args, script[:-3], module.validate,
+                          ["--env-id", env_id, "--steps-per-epoch", "64", "--num-envs", "2", "--epochs", "2",
+                           "--quiet", "--eval-every", "0", "--output-dir", str(tmp_path)])
+    with pytest.raises(NonFiniteError, match="non-finite policy phase .* at epoch 1"):
+        module.main(args, spec)
     (run_dir,) = glob.glob(str(tmp_path / "*"))
     with open(os.path.join(run_dir, "checkpoint.pkl"), "rb") as f:
         saved = pickle.load(f)
     assert saved["epoch"] == 0
-    assert all(bool(jnp.isfinite(x).all()) for x in __import__("jax").tree.leaves(saved["actor"]["params"]))
+    leaves = jax.tree.leaves(saved["state"]["actor"]["params"])
+    assert leaves and all(bool(jnp.isfinite(x).all()) for x in leaves)
 
 
 def _bad_inputs(script, tmp_path):
@@ -172,13 +185,30 @@ def _bad_inputs(script, tmp_path):
 
 @pytest.mark.parametrize("script", sorted(SCRIPTS))
 def test_bad_input_table(tmp_path, script):
+    """Every bad input is refused by the parser with a message naming it, before anything is written."""
+    module = load_script(script)
+    out = tmp_path / "out"
     for flags, message in _bad_inputs(script, tmp_path):
-        out = tmp_path / "out"
+        if message is None:
+            continue
         extra = [] if "--output-dir" in flags else ["--output-dir", str(out)]
-        proc = subprocess.run(cmd(script, *flags, *extra), capture_output=True, text=True, cwd=ROOT, env=ENV)
-        assert proc.returncode != 0, (flags, proc.stderr)
-        assert "Traceback" not in proc.stderr, (flags, proc.stderr)
-        if message is not None:
-            lines = [l for l in proc.stderr.splitlines() if l.strip()]
-            assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], (flags, proc.stderr)
+        with pytest.raises(ArgumentError) as err:
+            parse(module.Args, os.path.basename(script)[:-3], module.validate, [*flags, *extra])
+        assert message in str(err.value), (flags, str(err.value))
+        assert "\n" not in str(err.value)
         assert not out.exists(), flags
+
+
+@pytest.mark.parametrize("script", sorted(SCRIPTS))
+def test_bad_input_from_the_shell_is_one_line(tmp_path, script):
+    """The same refusal from the command line: one "error:" line, a non-zero exit, no traceback;
+    tyro's own parse errors (a word for a number) exit non-zero without a traceback too."""
+    out = tmp_path / "out"
+    for flags, one_line in ((["--env-id", SCRIPTS[script][1]], True), (["--seed", "x"], False)):
+        proc = subprocess.run(cmd(script, *flags, "--output-dir", str(out)), capture_output=True, text=True,
+                              cwd=ROOT, env=ENV, timeout=120)
+        assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+        if one_line:
+            lines = [l for l in proc.stderr.splitlines() if l.strip()]
+            assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
+        assert not out.exists()
