@@ -35,11 +35,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import tyro
+from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield.forest import forest_predict
-from shield.runs import ArgumentError
+from shield import AdaptiveShield, UnknownEnvError, forest_predict, make_vector_env, resolve_env, step_outcome
+from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError, NonFiniteError, Run,
+                         TimedJit, check_finite, check_output_dir, cli_main, progress, require, to_host)
 
 
 @dataclass
@@ -128,13 +129,14 @@ class Args:
     """wandb entity (team)"""
     quiet: bool = False
     """no progress bar"""
+    checkpoint_every: int = 10
+    """save a checkpoint every this many epochs (always at the end and on Ctrl-C / SIGTERM); 0: only then"""
+    resume: Optional[str] = None
+    """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend it)"""
 
 
 def validate(args: Args):
     """Resolve the per-environment defaults and check every value before anything is written."""
-    from shield import UnknownEnvError, resolve_env
-    from shield.runs import check_output_dir, require
-
     try:
         # Quiet here: on bad input the error must be the only line on stderr; main() says the mapping.
         spec = resolve_env(args.env_id, verbose=False)
@@ -151,6 +153,7 @@ def validate(args: Args):
                  "eval_episodes"):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     require(args.eval_every >= 0, f"--eval-every must be >= 0, got {args.eval_every}")
+    require(args.checkpoint_every >= 0, f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     require(args.shield_max_depth is None or args.shield_max_depth > 0, "--shield-max-depth must be positive")
     require(args.steps_per_epoch % args.num_envs == 0,
             f"--num-envs ({args.num_envs}) must divide --steps-per-epoch ({args.steps_per_epoch})")
@@ -306,14 +309,11 @@ def minibatch_scan(state, data, key, epochs, num_minibatches, step):
     return state, key, jax.tree.map(jnp.mean, metrics)
 
 
-def main(args: Args, spec) -> None:
-    from shield import AdaptiveShield, make_vector_env, resolve_env, step_outcome
-    from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, PPO_COLUMNS, SHIELD_COLUMNS, Run, TimedJit, progress)
-
+def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
-    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
-    run = Run(args, run_name, columns, {"gym_id": spec.gym_id})
+    run = Run(args, "pspo_continuous", f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}", columns,
+              {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Environment set-up ------------------------------------------------------------------
     E, K = args.num_envs, (args.n_max_samp if args.shield else 1)
@@ -469,14 +469,39 @@ def main(args: Args, spec) -> None:
     blocked_buf = np.zeros((T, E, K), bool)
     epsilon = np.float32(args.epsilon)
 
-    obs, _ = envs.reset(seed=args.seed)
+    # -- Resume: the checkpoint holds everything but the envs, which start fresh episodes ------
+    first_epoch, reset_seed = 1, args.seed
+    counters = {"global_step": 0, "cumulative_episodes": 0, "cumulative_failures": 0, "episodes_since_fit": 0}
+    if checkpoint is not None:
+        saved = checkpoint["state"]
+        actor_state, critic_state = actor_state.replace(**saved["actor"]), critic_state.replace(**saved["critic"])
+        key, shield, counters = jnp.asarray(saved["key"]), saved["shield"], checkpoint["counters"]
+        first_epoch = checkpoint["epoch"] + 1
+        reset_seed = args.seed + 7919 * first_epoch  # fresh episodes, distinct from the first run's
+        print(f"[resume] {run.dir}: continuing at epoch {first_epoch} of {args.epochs}; "
+              "the episodes in progress at the checkpoint start again", file=sys.stderr)
+    global_step, cum_episodes, cum_failures, episodes_since_fit = (
+        counters["global_step"], counters["cumulative_episodes"], counters["cumulative_failures"],
+        counters["episodes_since_fit"])
+    obs, _ = envs.reset(seed=reset_seed)
     ep_return, ep_length = np.zeros(E), np.zeros(E, np.int64)
-    global_step = cum_episodes = cum_failures = episodes_since_fit = 0
-    start = time.perf_counter()
     bar = progress(args.epochs, args.quiet, f"PSPO {spec.gym_id}")
+    bar.update(first_epoch - 1)
 
-    for epoch in range(1, args.epochs + 1):  # L1; EB and UB (L2-3) are the buffers above, overwritten
+    for epoch in range(first_epoch, args.epochs + 1):  # L1; EB and UB (L2-3) are the buffers above, overwritten
         epoch_start, compile_before = time.perf_counter(), compile_seconds()
+        good_counters = {"global_step": global_step, "cumulative_episodes": cum_episodes,
+                         "cumulative_failures": cum_failures, "episodes_since_fit": episodes_since_fit}
+        good_state = {"actor": to_host(actor_state), "critic": to_host(critic_state), "key": np.asarray(key),
+                      "shield": shield}
+
+        def guard(phase, values=(), trees=()):
+            """Stop on a non-finite loss or parameter, checkpointing the state the epoch started from."""
+            try:
+                check_finite(phase, epoch, values, trees)
+            except NonFiniteError:
+                run.save_checkpoint(epoch - 1, good_counters, **good_state)
+                raise
         ep_returns, ep_lengths, n_failures, n_fallbacks, fit_seconds = [], [], 0, 0, 0.0
 
         # -- Data collection phase (L4-28) ----------------------------------------------------
@@ -526,6 +551,7 @@ def main(args: Args, spec) -> None:
                  "returns": returns.reshape(N)}
         actor_state, critic_state, key, (pg_loss, v_loss, entropy, approx_kl, clip_frac) = policy_phase(
             actor_state, critic_state, batch, key)
+        guard("policy phase (PPO loss or parameters)", (pg_loss, v_loss), (actor_state.params, critic_state.params))
 
         # -- Unsafe buffer UB: blocked candidates (L12) and failures (L18), penalty as return --
         # Actions as sampled (unclipped): the aux phase's PPO loss takes their log-prob.
@@ -546,9 +572,11 @@ def main(args: Args, spec) -> None:
             snapshot = actor_state.params
             aux_params, key, aux_loss, aux_kl = aux_phase(snapshot, critic_state.params, batch, ub,
                                                           np.float32(args.penalty), key)
+            guard("aux phase (loss or aux parameters)", (aux_loss,), (aux_params,))
             in_ub = (blocked_buf.any(axis=2) | eb_failed).reshape(N).astype(np.float32)
             new_params, key, distill_loss, kl_ub, kl_eb = aux_update(snapshot, aux_params, batch["obs"],
                                                                      jnp.asarray(in_ub), key)
+            guard("AuxUpdate (distillation loss or actor parameters)", (distill_loss,), (new_params,))
             actor_state = actor_state.replace(params=new_params)
             aux_row = {"aux_loss": float(aux_loss), "aux_kl": float(aux_kl), "distill_loss": float(distill_loss),
                        "distill_kl_ub": float(kl_ub), "distill_kl_eb": float(kl_eb)}
@@ -563,7 +591,7 @@ def main(args: Args, spec) -> None:
             "cumulative_episodes": cum_episodes, "cumulative_failures": cum_failures,
             "episodic_return": float(np.mean(ep_returns)) if ep_returns else None,
             "episodic_length": float(np.mean(ep_lengths)) if ep_lengths else None,
-            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": end - start,
+            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": run.elapsed(),
             "collect_seconds": collect_end - epoch_start, "update_seconds": end - collect_end,
             "compile_seconds": epoch_compile,
             "blocked_candidates": int(blocked_buf.sum()), "fallbacks": n_fallbacks, "unsafe_buffer_size": n_ub,
@@ -575,13 +603,15 @@ def main(args: Args, spec) -> None:
         if args.eval_every and (epoch % args.eval_every == 0 or epoch == args.epochs):
             row["eval_return"], row["eval_failure_rate"] = evaluate(actor_state.params, args.seed + 10_000 + epoch)
         run.log(row)
-        bar.set_postfix(ret=f"{row['episodic_return'] or float('nan'):.1f}", failures=cum_failures, sps=f"{row['sps']:.0f}")
+        bar.set_postfix(ret=f"{np.mean(ep_returns) if ep_returns else float('nan'):.1f}", failures=cum_failures,
+                        sps=f"{row['sps']:.0f}")
         bar.update(1)
+        run.end_epoch(epoch, {"global_step": global_step, "cumulative_episodes": cum_episodes,
+                              "cumulative_failures": cum_failures, "episodes_since_fit": episodes_since_fit},
+                      actor=to_host(actor_state), critic=to_host(critic_state), key=np.asarray(key), shield=shield)
     bar.close()
 
     # -- Save the final actor (mean network and log-std), critic and shield, and the shield's rules
-    from flax import serialization
-
     with open(run.path("actor.msgpack"), "wb") as f:
         f.write(serialization.to_bytes(actor_state.params))
     with open(run.path("critic.msgpack"), "wb") as f:
@@ -593,16 +623,9 @@ def main(args: Args, spec) -> None:
     envs.close()
     if eval_envs is not None:
         eval_envs.close()
-    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {time.perf_counter() - start:.1f} s",
+    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {run.elapsed():.1f} s",
           file=sys.stderr)
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    try:
-        env_spec = validate(args)
-    except ArgumentError as e:
-        from shield.runs import fail
-
-        fail(str(e))
-    main(args, env_spec)
+    cli_main(Args, "pspo_continuous", validate, main)

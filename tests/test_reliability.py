@@ -21,6 +21,9 @@ PSPO = {
     "pspo_discrete.py": ("CartPole-v1", "InvertedPendulum-v2",
                          ["--steps-per-epoch", "200", "--num-envs", "4", "--shield-trees", "10", "--epsilon", "0.5",
                           "--n-ss-update", "5", "--eval-every", "2", "--eval-episodes", "2"]),
+    "pspo_continuous.py": ("InvertedPendulum-v2", "CartPole-v1",
+                           ["--steps-per-epoch", "200", "--num-envs", "4", "--shield-trees", "10", "--epsilon", "0.5",
+                            "--n-ss-update", "3", "--eval-every", "2", "--eval-episodes", "2"]),
 }
 SCRIPTS = dict(PSPO)
 
@@ -29,8 +32,12 @@ def load_script(script):
     """Import a training script as a module (its main() is not run)."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location(os.path.basename(script)[:-3], os.path.join(ROOT, script))
+    name = os.path.basename(script)[:-3]
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, script))
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up while the class is built
     spec.loader.exec_module(module)
     return module
 
