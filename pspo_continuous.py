@@ -234,8 +234,10 @@ def first_allowed(p_unsafe, epsilon):
 
 def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_candidates, n_trees, use_shield=True):
     """Algo 1 L6-15 for E envs at once: draw K = `num_candidates` actions per env from pi, query the
-    compiled shield on all E * K rows [obs, clipped candidate] in one go, take the first allowed
-    candidate (fallback: the first).
+    compiled shield on the rows [obs, clipped candidate], take the first allowed candidate
+    (fallback: the first). The first candidate of every env is queried first; the other E * (K - 1)
+    rows only when one of them is blocked (the answer is the same, and the query is ~K times
+    cheaper on the steps where nothing is blocked, which are most of them).
 
     Returns
       sampled    (E, A)    the chosen candidate as sampled (unclipped): EB stores it for PPO;
@@ -252,8 +254,13 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
     if use_shield:
         features = jnp.concatenate([jnp.broadcast_to(obs[:, None, :], (E, K, obs.shape[-1])), clipped], axis=-1)
         # The binary shield has one output column: P(label 1 = unsafe) of each row.
-        p_unsafe = forest_predict(forest, features.reshape(E * K, -1), n_trees)[:, 0].reshape(E, K)
-        idx, blocked, fallback = first_allowed(p_unsafe, epsilon)
+        p_first = forest_predict(forest, features[:, 0], n_trees)[:, 0]
+        p_rest = jnp.zeros((E, 0)) if K == 1 else jax.lax.cond(
+            jnp.any(p_first > epsilon),
+            lambda: forest_predict(forest, features[:, 1:].reshape(E * (K - 1), -1), n_trees)[:, 0].reshape(E, K - 1),
+            lambda: jnp.zeros((E, K - 1)),  # never looked at: every env executes its first candidate
+        )
+        idx, blocked, fallback = first_allowed(jnp.concatenate([p_first[:, None], p_rest], axis=1), epsilon)
     else:
         idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
     sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
@@ -345,6 +352,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         return gaussian_log_prob(mean, log_std, actions), gaussian_entropy(log_std)
 
     # -- Jitted functions ----------------------------------------------------------------------
+    # P(unsafe) <= 1 always, so with epsilon = 1 (the paper's LunarLanderContinuous value) nothing can
+    # be blocked: skipping the query then changes no result.
+    query_shield = args.shield and args.epsilon < 1.0
+
     def select_action(actor_params, critic_params, forest, obs, key, epsilon):
         """One env step of Algo 1 L6-15 for all envs: draw K candidates from pi, evaluate the
         compiled shield on all E * K [obs, clipped candidate] rows, execute the first allowed one
@@ -352,7 +363,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         mean, log_std = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
         sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
-            mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, args.shield)
+            mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield)
         return sampled, executed, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 
     def policy_phase(actor_state, critic_state, batch, key):
@@ -533,7 +544,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             episodes_since_fit += int(done.sum())
             obs = next_obs
             if args.shield and episodes_since_fit >= args.n_ss_update:  # L26-27
-                fit_seconds += shield.fit()["seconds"]
+                # Refit only if a failure arrived since the last fit; otherwise the forest would relearn
+                # the same unsafe set from a resampled safe reservoir (a documented deviation, for speed).
+                if shield.has_new_unsafe:
+                    fit_seconds += shield.fit()["seconds"]
                 episodes_since_fit = 0
         global_step += N
         collect_end = time.perf_counter()

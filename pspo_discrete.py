@@ -271,13 +271,17 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     value_fn = lambda params, obs: critic.apply(params, obs)[..., 0]
 
     # -- Jitted functions ----------------------------------------------------------------------
+    # P(unsafe) <= 1 always, so with epsilon = 1 (the paper's CartPole value) nothing can be blocked:
+    # skipping the query then changes no result.
+    query_shield = args.shield and args.epsilon < 1.0
+
     def select_action(actor_params, critic_params, forest, obs, key, epsilon):
         """One env step of Algo 1 L6-15 for all envs: draw K candidates from pi, evaluate the
         compiled shield on them, execute the first allowed one (fallback: the first)."""
         logits = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
         candidates = jax.random.categorical(sub, logits[:, None, :], shape=(E, K))
-        if args.shield:
+        if query_shield:
             # Discrete shield features are the observation alone: one forest query per env gives
             # P(unsafe) of every action (label i+1), gathered for each candidate.
             p_action = forest_predict(forest, obs, args.shield_trees)
@@ -457,7 +461,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             episodes_since_fit += int(done.sum())
             obs = next_obs
             if args.shield and episodes_since_fit >= args.n_ss_update:  # L26-27
-                fit_seconds += shield.fit()["seconds"]
+                # Refit only if a failure arrived since the last fit; otherwise the forest would relearn
+                # the same unsafe set from a resampled safe reservoir (a documented deviation, for speed).
+                if shield.has_new_unsafe:
+                    fit_seconds += shield.fit()["seconds"]
                 episodes_since_fit = 0
         global_step += N
         collect_end = time.perf_counter()

@@ -39,10 +39,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import tyro
+from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield.runs import ArgumentError
+from shield import UnknownEnvError, make_vector_env, resolve_env, step_outcome
+from shield.runs import (BASE_COLUMNS, ArgumentError, NonFiniteError, Run, TimedJit, check_finite, check_output_dir,
+                         cli_main, progress, require, to_host)
 
 
 @dataclass
@@ -101,13 +103,14 @@ class Args:
     """wandb entity (team)"""
     quiet: bool = False
     """no progress bar"""
+    checkpoint_every: int = 10
+    """save a checkpoint every this many epochs (always at the end and on Ctrl-C / SIGTERM); 0: only then"""
+    resume: Optional[str] = None
+    """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend it)"""
 
 
 def validate(args: Args):
     """Resolve the per-environment defaults and check every value before anything is written."""
-    from shield import UnknownEnvError, resolve_env
-    from shield.runs import check_output_dir, require
-
     try:
         # Quiet here: on bad input the error must be the only line on stderr; main() says the mapping.
         spec = resolve_env(args.env_id, verbose=False)
@@ -120,7 +123,7 @@ def validate(args: Args):
     for name in ("epochs", "steps_per_epoch", "num_envs", "batch_size", "update_every", "replay_size", "hidden",
                  "eval_episodes"):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("start_steps", "update_after", "eval_every"):
+    for name in ("start_steps", "update_after", "eval_every", "checkpoint_every"):
         require(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     require(args.steps_per_epoch % args.num_envs == 0,
             f"--num-envs ({args.num_envs}) must divide --steps-per-epoch ({args.steps_per_epoch})")
@@ -200,10 +203,30 @@ def polyak_update(target, online, polyak):
     return jax.tree.map(lambda t, o: polyak * t + (1.0 - polyak) * o, target, online)
 
 
-def main(args: Args, spec) -> None:
-    from shield import make_vector_env, resolve_env, step_outcome
-    from shield.runs import BASE_COLUMNS, Run, TimedJit, progress
+def replay_state(rb, ptr, size):
+    """The checkpointable replay buffer: its filled rows (all of them once the ring has wrapped),
+    the write pointer, the size and the capacity."""
+    return {"data": {k: v[:size] for k, v in rb.items()}, "ptr": int(ptr), "size": int(size),
+            "capacity": len(rb["rewards"])}
 
+
+def restore_replay(rb, saved):
+    """Fill the empty buffer `rb` from a checkpoint's `replay_state`; returns (ptr, size). Where the
+    capacity differs (a resume that changes --epochs moves the cap min(replay_size, epochs * N)),
+    the newest transitions that fit are kept, oldest first."""
+    capacity, size, data = len(rb["rewards"]), saved["size"], saved["data"]
+    if saved["capacity"] == capacity:
+        for k, v in rb.items():
+            v[:size] = data[k]
+        return saved["ptr"], size
+    order = (saved["ptr"] + np.arange(size)) % saved["capacity"] if size == saved["capacity"] else np.arange(size)
+    order = order[len(order) - min(size, capacity):]
+    for k, v in rb.items():
+        v[:len(order)] = data[k][order]
+    return len(order) % capacity, len(order)
+
+
+def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
 
     # -- Environment set-up (before the run directory, so config.json holds the resolved target entropy)
@@ -222,7 +245,7 @@ def main(args: Args, spec) -> None:
 
     run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     columns = BASE_COLUMNS + ["q_loss", "policy_loss", "alpha", "entropy"]
-    run = Run(args, run_name, columns, {"gym_id": spec.gym_id})
+    run = Run(args, "baselines/sac_continuous", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Networks --------------------------------------------------------------------------------
     actor = SquashedGaussianActor(action_dim, args.hidden)
@@ -317,14 +340,55 @@ def main(args: Args, spec) -> None:
     rb_ptr = rb_size = 0
     rng = np.random.default_rng(args.seed)  # random actions and replay sampling
 
-    obs, _ = envs.reset(seed=args.seed)
+    # -- Resume: the checkpoint holds everything but the envs, which start fresh episodes ------
+    # (whether start_steps and update_after have passed follows from the restored global_step)
+    first_epoch, reset_seed = 1, args.seed
+    counters = {"global_step": 0, "cumulative_episodes": 0, "cumulative_failures": 0}
+    if checkpoint is not None:
+        saved = checkpoint["state"]
+        actor_state, q_state = actor_state.replace(**saved["actor"]), q_state.replace(**saved["critic"])
+        q_target, alpha_state = jax.tree.map(jnp.asarray, saved["critic_target"]), alpha_state.replace(**saved["alpha"])
+        rb_ptr, rb_size = restore_replay(rb, saved["replay"])
+        rng.bit_generator.state = saved["rng"]
+        key, counters = jnp.asarray(saved["key"]), checkpoint["counters"]
+        first_epoch = checkpoint["epoch"] + 1
+        reset_seed = args.seed + 7919 * first_epoch  # fresh episodes, distinct from the first run's
+        print(f"[resume] {run.dir}: continuing at epoch {first_epoch} of {args.epochs}; "
+              "the episodes in progress at the checkpoint start again", file=sys.stderr)
+    global_step, cum_episodes, cum_failures = (
+        counters["global_step"], counters["cumulative_episodes"], counters["cumulative_failures"])
+    obs, _ = envs.reset(seed=reset_seed)
     ep_return, ep_length = np.zeros(E), np.zeros(E, np.int64)
-    global_step = cum_episodes = cum_failures = 0
-    start = time.perf_counter()
     bar = progress(args.epochs, args.quiet, f"SAC {spec.gym_id}")
+    bar.update(first_epoch - 1)
 
-    for epoch in range(1, args.epochs + 1):
+    def learner_state():
+        """The checkpointed state but the replay buffer: networks, optimisers, temperature, RNGs."""
+        return {"actor": to_host(actor_state), "critic": to_host(q_state), "critic_target": jax.device_get(q_target),
+                "alpha": to_host(alpha_state), "rng": rng.bit_generator.state, "key": np.asarray(key)}
+
+    for epoch in range(first_epoch, args.epochs + 1):
         epoch_start, compile_before = time.perf_counter(), compile_seconds()
+        good_counters = {"global_step": global_step, "cumulative_episodes": cum_episodes,
+                         "cumulative_failures": cum_failures}
+        good_state = learner_state()
+        # The replay buffer as the epoch started: its size and pointer, and the rows the epoch's N
+        # transitions will overwrite (a copy of N rows, not of the whole buffer).
+        good_ptr, good_size = rb_ptr, rb_size
+        undo_idx = (rb_ptr + np.arange(min(N, capacity))) % capacity
+        undo = {k: v[undo_idx].copy() for k, v in rb.items()}
+
+        def guard(phase, values=(), trees=()):
+            """Stop on a non-finite loss or parameter, checkpointing the state the epoch started from."""
+            try:
+                check_finite(phase, epoch, values, trees)
+            except NonFiniteError:
+                for k, v in rb.items():
+                    v[undo_idx] = undo[k]
+                run.save_checkpoint(epoch - 1, good_counters, **good_state,
+                                    replay=replay_state(rb, good_ptr, good_size))
+                raise
+
         ep_returns, ep_lengths, n_failures, update_seconds, metrics = [], [], 0, 0.0, []
 
         for t in range(T):
@@ -365,6 +429,8 @@ def main(args: Args, spec) -> None:
                 actor_state, q_state, q_target, alpha_state, key, m = update(
                     actor_state, q_state, q_target, alpha_state, batches, key)
                 jax.block_until_ready(m)
+                guard("update (Q, policy or temperature loss, or parameters)", m,
+                      (actor_state.params, q_state.params, q_target, alpha_state.params))
                 metrics.append(m)
                 update_seconds += time.perf_counter() - update_start
         end = time.perf_counter()
@@ -377,7 +443,7 @@ def main(args: Args, spec) -> None:
             "cumulative_episodes": cum_episodes, "cumulative_failures": cum_failures,
             "episodic_return": float(np.mean(ep_returns)) if ep_returns else None,
             "episodic_length": float(np.mean(ep_lengths)) if ep_lengths else None,
-            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": end - start,
+            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": run.elapsed(),
             "collect_seconds": end - epoch_start - update_seconds, "update_seconds": update_seconds,
             "compile_seconds": epoch_compile,
         }
@@ -387,13 +453,15 @@ def main(args: Args, spec) -> None:
         if args.eval_every and (epoch % args.eval_every == 0 or epoch == args.epochs):
             row["eval_return"], row["eval_failure_rate"] = evaluate(actor_state.params, args.seed + 10_000 + epoch)
         run.log(row)
-        bar.set_postfix(ret=f"{np.nan if row['episodic_return'] is None else row['episodic_return']:.1f}", failures=cum_failures, sps=f"{row['sps']:.0f}")
+        bar.set_postfix(ret=f"{np.mean(ep_returns) if ep_returns else float('nan'):.1f}", failures=cum_failures,
+                        sps=f"{row['sps']:.0f}")
         bar.update(1)
+        run.end_epoch(epoch, {"global_step": global_step, "cumulative_episodes": cum_episodes,
+                              "cumulative_failures": cum_failures},
+                      replay=replay_state(rb, rb_ptr, rb_size), **learner_state())
     bar.close()
 
     # -- Save the final policy, Q networks, targets and temperature -----------------------------
-    from flax import serialization
-
     with open(run.path("actor.msgpack"), "wb") as f:
         f.write(serialization.to_bytes(actor_state.params))
     with open(run.path("critic.msgpack"), "wb") as f:
@@ -407,16 +475,9 @@ def main(args: Args, spec) -> None:
     envs.close()
     if eval_envs is not None:
         eval_envs.close()
-    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {time.perf_counter() - start:.1f} s",
+    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {run.elapsed():.1f} s",
           file=sys.stderr)
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    try:
-        env_spec = validate(args)
-    except ArgumentError as e:
-        from shield.runs import fail
-
-        fail(str(e))
-    main(args, env_spec)
+    cli_main(Args, "baselines/sac_continuous", validate, main)

@@ -34,10 +34,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import tyro
+from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield.runs import ArgumentError
+from shield import UnknownEnvError, make_vector_env, resolve_env, step_outcome
+from shield.runs import (BASE_COLUMNS, ArgumentError, NonFiniteError, Run, TimedJit, check_finite, check_output_dir,
+                         cli_main, progress, require, to_host)
 
 
 @dataclass
@@ -86,13 +88,14 @@ class Args:
     """wandb entity (team)"""
     quiet: bool = False
     """no progress bar"""
+    checkpoint_every: int = 10
+    """save a checkpoint every this many epochs (always at the end and on Ctrl-C / SIGTERM); 0: only then"""
+    resume: Optional[str] = None
+    """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend it)"""
 
 
 def validate(args: Args):
     """Resolve the per-environment defaults and check every value before anything is written."""
-    from shield import UnknownEnvError, resolve_env
-    from shield.runs import check_output_dir, require
-
     try:
         # Quiet here: on bad input the error must be the only line on stderr; main() says the mapping.
         spec = resolve_env(args.env_id, verbose=False)
@@ -104,6 +107,7 @@ def validate(args: Args):
     for name in ("epochs", "steps_per_epoch", "num_envs", "train_v_iters", "hidden", "eval_episodes"):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     require(args.eval_every >= 0, f"--eval-every must be >= 0, got {args.eval_every}")
+    require(args.checkpoint_every >= 0, f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     require(args.steps_per_epoch % args.num_envs == 0,
             f"--num-envs ({args.num_envs}) must divide --steps-per-epoch ({args.steps_per_epoch})")
     require(0.0 < args.gamma <= 1.0 and 0.0 <= args.gae_lambda <= 1.0, "--gamma must be in (0, 1], --gae-lambda in [0, 1]")
@@ -187,14 +191,11 @@ def approx_kl(new_logp, old_logp):
     return ((jnp.exp(log_ratio) - 1) - log_ratio).mean()
 
 
-def main(args: Args, spec) -> None:
-    from shield import make_vector_env, resolve_env, step_outcome
-    from shield.runs import BASE_COLUMNS, Run, TimedJit, progress
-
+def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
-    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     columns = BASE_COLUMNS + ["policy_loss", "value_loss", "entropy", "approx_kl"]
-    run = Run(args, run_name, columns, {"gym_id": spec.gym_id})
+    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run = Run(args, "baselines/vpg_continuous", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Environment set-up ------------------------------------------------------------------
     E = args.num_envs
@@ -291,14 +292,38 @@ def main(args: Args, spec) -> None:
     buf_dones = np.zeros((T, E), np.float32)
     buf_next_values = np.zeros((T, E), np.float32)
 
-    obs, _ = envs.reset(seed=args.seed)
+    # -- Resume: the checkpoint holds everything but the envs, which start fresh episodes ------
+    first_epoch, reset_seed = 1, args.seed
+    counters = {"global_step": 0, "cumulative_episodes": 0, "cumulative_failures": 0}
+    if checkpoint is not None:
+        saved = checkpoint["state"]
+        actor_state, critic_state = actor_state.replace(**saved["actor"]), critic_state.replace(**saved["critic"])
+        key, counters = jnp.asarray(saved["key"]), checkpoint["counters"]
+        first_epoch = checkpoint["epoch"] + 1
+        reset_seed = args.seed + 7919 * first_epoch  # fresh episodes, distinct from the first run's
+        print(f"[resume] {run.dir}: continuing at epoch {first_epoch} of {args.epochs}; "
+              "the episodes in progress at the checkpoint start again", file=sys.stderr)
+    global_step, cum_episodes, cum_failures = (
+        counters["global_step"], counters["cumulative_episodes"], counters["cumulative_failures"])
+    obs, _ = envs.reset(seed=reset_seed)
     ep_return, ep_length = np.zeros(E), np.zeros(E, np.int64)
-    global_step = cum_episodes = cum_failures = 0
-    start = time.perf_counter()
     bar = progress(args.epochs, args.quiet, f"VPG {spec.gym_id}")
+    bar.update(first_epoch - 1)
 
-    for epoch in range(1, args.epochs + 1):
+    for epoch in range(first_epoch, args.epochs + 1):
         epoch_start, compile_before = time.perf_counter(), compile_seconds()
+        good_counters = {"global_step": global_step, "cumulative_episodes": cum_episodes,
+                         "cumulative_failures": cum_failures}
+        good_state = {"actor": to_host(actor_state), "critic": to_host(critic_state), "key": np.asarray(key)}
+
+        def guard(phase, values=(), trees=()):
+            """Stop on a non-finite loss or parameter, checkpointing the state the epoch started from."""
+            try:
+                check_finite(phase, epoch, values, trees)
+            except NonFiniteError:
+                run.save_checkpoint(epoch - 1, good_counters, **good_state)
+                raise
+
         ep_returns, ep_lengths, n_failures = [], [], 0
 
         # -- Data collection ---------------------------------------------------------------------
@@ -338,6 +363,8 @@ def main(args: Args, spec) -> None:
         batch = {"obs": flat(buf_obs), "actions": flat(buf_actions), "logp": flat(buf_logp), "adv": adv.reshape(N),
                  "returns": returns.reshape(N)}
         actor_state, critic_state, (pg_loss, v_loss, entropy, kl) = update(actor_state, critic_state, batch)
+        guard("update (policy or value loss, or parameters)", (pg_loss, v_loss),
+              (actor_state.params, critic_state.params))
         jax.block_until_ready(actor_state.params)
         end = time.perf_counter()
         epoch_compile = compile_seconds() - compile_before
@@ -349,7 +376,7 @@ def main(args: Args, spec) -> None:
             "cumulative_episodes": cum_episodes, "cumulative_failures": cum_failures,
             "episodic_return": float(np.mean(ep_returns)) if ep_returns else None,
             "episodic_length": float(np.mean(ep_lengths)) if ep_lengths else None,
-            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": end - start,
+            "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": run.elapsed(),
             "collect_seconds": collect_end - epoch_start, "update_seconds": end - collect_end,
             "compile_seconds": epoch_compile,
             "policy_loss": float(pg_loss), "value_loss": float(v_loss), "entropy": float(entropy),
@@ -358,13 +385,15 @@ def main(args: Args, spec) -> None:
         if args.eval_every and (epoch % args.eval_every == 0 or epoch == args.epochs):
             row["eval_return"], row["eval_failure_rate"] = evaluate(actor_state.params, args.seed + 10_000 + epoch)
         run.log(row)
-        bar.set_postfix(ret=f"{np.nan if row['episodic_return'] is None else row['episodic_return']:.1f}", failures=cum_failures, sps=f"{row['sps']:.0f}")
+        bar.set_postfix(ret=f"{np.mean(ep_returns) if ep_returns else float('nan'):.1f}", failures=cum_failures,
+                        sps=f"{row['sps']:.0f}")
         bar.update(1)
+        run.end_epoch(epoch, {"global_step": global_step, "cumulative_episodes": cum_episodes,
+                              "cumulative_failures": cum_failures},
+                      actor=to_host(actor_state), critic=to_host(critic_state), key=np.asarray(key))
     bar.close()
 
     # -- Save the final policy and value function ------------------------------------------------
-    from flax import serialization
-
     with open(run.path("actor.msgpack"), "wb") as f:
         f.write(serialization.to_bytes(actor_state.params))
     with open(run.path("critic.msgpack"), "wb") as f:
@@ -373,16 +402,9 @@ def main(args: Args, spec) -> None:
     envs.close()
     if eval_envs is not None:
         eval_envs.close()
-    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {time.perf_counter() - start:.1f} s",
+    print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {run.elapsed():.1f} s",
           file=sys.stderr)
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    try:
-        env_spec = validate(args)
-    except ArgumentError as e:
-        from shield.runs import fail
-
-        fail(str(e))
-    main(args, env_spec)
+    cli_main(Args, "baselines/vpg_continuous", validate, main)

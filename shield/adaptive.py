@@ -52,6 +52,7 @@ class AdaptiveShield:
         self._unsafe_y = np.zeros(64, np.int64)
         self._n_unsafe = 0
         self.n_fits = 0
+        self.unsafe_at_fit = 0  # unsafe samples in the memory at the last fit
         self.forest: RandomForestClassifier | None = None
         self.arrays: ForestArrays = export_forest(None, self.label_columns, n_estimators)
         self._predict = jax.jit(partial(forest_predict, n_trees=n_estimators))
@@ -96,6 +97,11 @@ class AdaptiveShield:
     def n_unsafe(self) -> int:
         return self._n_unsafe
 
+    @property
+    def has_new_unsafe(self) -> bool:
+        """Whether a failure was recorded since the last fit: only then can a refit learn something."""
+        return self._n_unsafe > self.unsafe_at_fit
+
     def memory(self) -> tuple[np.ndarray, np.ndarray]:
         """(features, labels) the next fit will use."""
         x = np.concatenate([self._safe_x[: self.n_safe], self._unsafe_x[: self._n_unsafe]])
@@ -116,6 +122,7 @@ class AdaptiveShield:
             node_cap, depth_cap = capacities(self.arrays, self.n_estimators)
             self.arrays = export_forest(self.forest, self.label_columns, self.n_estimators, node_cap, depth_cap)
             self.n_fits += 1
+            self.unsafe_at_fit = self._n_unsafe
             fitted = True
         node_cap, depth_cap = capacities(self.arrays, self.n_estimators)
         return {"fitted": fitted, "samples": self.n_safe + self._n_unsafe, "unsafe_samples": self._n_unsafe,

@@ -25,7 +25,40 @@ PSPO = {
                            ["--steps-per-epoch", "200", "--num-envs", "4", "--shield-trees", "10", "--epsilon", "0.5",
                             "--n-ss-update", "3", "--eval-every", "2", "--eval-episodes", "2"]),
 }
-SCRIPTS = dict(PSPO)
+SCRIPTS = {
+    **PSPO,
+    "baselines/vpg_discrete.py": ("CartPole-v1", "InvertedPendulum-v2",
+                                  ["--steps-per-epoch", "200", "--num-envs", "2", "--eval-every", "2",
+                                   "--eval-episodes", "2"]),
+    "baselines/vpg_continuous.py": ("InvertedPendulum-v2", "CartPole-v1",
+                                    ["--steps-per-epoch", "200", "--num-envs", "2", "--eval-every", "2",
+                                     "--eval-episodes", "2"]),
+    "baselines/sac_continuous.py": ("InvertedPendulum-v2", "CartPole-v1",
+                                    ["--steps-per-epoch", "100", "--num-envs", "1", "--start-steps", "50",
+                                     "--update-after", "50", "--update-every", "50", "--eval-every", "2",
+                                     "--eval-episodes", "2"]),
+}
+
+
+def pspo_state_continues(cut, final, total_steps):
+    """The shield keeps learning from the one it was cut at: its unsafe samples are all kept."""
+    assert final["shield"].n_unsafe >= cut["shield"].n_unsafe
+
+
+def replay_continues(cut, final, total_steps):
+    """The replay buffer holds every transition of both parts (its capacity is the total steps)."""
+    assert cut["replay"]["size"] == total_steps // 2
+    assert final["replay"]["size"] == total_steps and final["replay"]["capacity"] == total_steps
+    assert all(len(v) == total_steps for v in final["replay"]["data"].values())
+
+
+# script -> (epochs of the kill-and-resume test, a check of the final checkpoint's state against
+# the one the run was cut at); checkpoints every 2 epochs, the kill comes once epoch 3 is logged.
+RESUME = {
+    "pspo_discrete.py": (5, pspo_state_continues),
+    "pspo_continuous.py": (5, pspo_state_continues),
+    "baselines/sac_continuous.py": (4, replay_continues),
+}
 
 
 def load_script(script):
@@ -66,10 +99,11 @@ def check_continuity(rows, epochs):
         assert (int(r["cumulative_episodes"]), int(r["cumulative_failures"])) == (cum_e, cum_f)
 
 
-@pytest.mark.parametrize("script", sorted(PSPO))
+@pytest.mark.parametrize("script", sorted(RESUME))
 def test_kill_and_resume_continues_the_run(tmp_path, script):
-    env_id, _, small = PSPO[script]
-    flags = ["--env-id", env_id, *small, "--epochs", "5", "--checkpoint-every", "2"]
+    env_id, _, small = SCRIPTS[script]
+    epochs, check_state = RESUME[script]
+    flags = ["--env-id", env_id, *small, "--epochs", str(epochs), "--checkpoint-every", "2"]
     full = subprocess.run(cmd(script, *flags, "--output-dir", str(tmp_path / "full")), capture_output=True, text=True,
                           cwd=ROOT, env=ENV, timeout=600)
     assert full.returncode == 0, full.stderr
@@ -83,7 +117,7 @@ def test_kill_and_resume_continues_the_run(tmp_path, script):
         dirs = glob.glob(str(tmp_path / "cut" / "*"))
         if dirs and os.path.exists(os.path.join(dirs[0], "metrics.csv")) and len(rows_of(dirs[0])) >= 3:
             break
-        time.sleep(0.1)
+        time.sleep(0.02)  # an epoch of the small SAC run takes well under a second
     proc.kill()
     proc.wait()
     (cut_dir,) = glob.glob(str(tmp_path / "cut" / "*"))
@@ -96,19 +130,19 @@ def test_kill_and_resume_continues_the_run(tmp_path, script):
     assert resumed.returncode == 0, resumed.stderr
     assert "continuing at epoch 3" in resumed.stderr
     rows, reference = rows_of(cut_dir), rows_of(full_dir)
-    check_continuity(rows, 5)
+    check_continuity(rows, epochs)
     # Up to the checkpoint the run is the uninterrupted one; the counters then continue from it.
     assert untimed(rows[:2]) == untimed(reference[:2])
     assert int(rows[2]["cumulative_episodes"]) == int(reference[1]["cumulative_episodes"]) + int(rows[2]["episodes"])
-    # The resumed run started from exactly the saved parameters and shield.
+    # The resumed run continued from the saved state (shield, replay buffer).
     with open(os.path.join(cut_dir, "checkpoint.pkl"), "rb") as f:
         final = pickle.load(f)
-    assert final["epoch"] == 5 and final["args"]["seed"] == saved["args"]["seed"]
-    assert final["state"]["shield"].n_unsafe >= saved["state"]["shield"].n_unsafe
+    assert final["epoch"] == epochs and final["args"]["seed"] == saved["args"]["seed"]
+    check_state(saved["state"], final["state"], int(rows[-1]["global_step"]))
     # Resuming a finished run does nothing, successfully.
     again = subprocess.run(cmd(script, "--resume", cut_dir), capture_output=True, text=True, cwd=ROOT, env=ENV)
     assert again.returncode == 0 and "already finished" in again.stderr
-    assert len(rows_of(cut_dir)) == 5
+    assert len(rows_of(cut_dir)) == epochs
 
 
 @pytest.mark.parametrize("script", sorted(PSPO))
@@ -200,7 +234,7 @@ def test_bad_input_table(tmp_path, script):
             continue
         extra = [] if "--output-dir" in flags else ["--output-dir", str(out)]
         with pytest.raises(ArgumentError) as err:
-            parse(module.Args, os.path.basename(script)[:-3], module.validate, [*flags, *extra])
+            parse(module.Args, script[:-3], module.validate, [*flags, *extra])
         assert message in str(err.value), (flags, str(err.value))
         assert "\n" not in str(err.value)
         assert not out.exists(), flags
