@@ -41,8 +41,9 @@ class Args:
     """training epochs (default: the Table 2 budget, CartPole 100, LunarLander 200)"""
     steps_per_epoch: int = 4000
     """env steps per epoch over all envs: the size of the exploration buffer EB"""
-    num_envs: int = 8
-    """parallel envs (SyncVectorEnv); must divide --steps-per-epoch"""
+    num_envs: int = 16
+    """parallel envs (SyncVectorEnv); must divide --steps-per-epoch. One jitted call per step serves them
+    all, so more envs amortise its dispatch cost (16: 250 steps per env and epoch)"""
     epsilon: Optional[float] = None
     """shield threshold: an action is allowed iff P(unsafe) <= epsilon (default: Table 1)"""
     penalty: Optional[float] = None
