@@ -111,11 +111,41 @@ def make_env(env_id: str, penalty: float | None = None, verbose: bool = True, **
     return SafetyWrapper(env, spec, spec.penalty if penalty is None else penalty)
 
 
-def make_vector_env(env_id: str, num_envs: int, penalty: float | None = None, verbose: bool = True) -> gym.vector.SyncVectorEnv:
+class SafeVectorEnv(gym.vector.SyncVectorEnv):
+    """gymnasium's SyncVectorEnv with SAME_STEP autoreset, whose `step` skips the generic merging
+    of every info key of every env (about a third of a CartPole step). Observations, rewards,
+    terminations and truncations are exactly SyncVectorEnv's; the info dict carries what the
+    training scripts read: `final_obs` / `_final_obs` for the envs that finished, and
+    `final_info["unsafe"]` / `final_info["_unsafe"]` (read them with `step_outcome`)."""
+
+    def step(self, actions):
+        n = self.num_envs
+        finished = np.zeros(n, dtype=bool)
+        unsafe = np.zeros(n, dtype=bool)
+        final_obs = None
+        for i, env in enumerate(self.envs):
+            obs, self._rewards[i], self._terminations[i], self._truncations[i], info = env.step(actions[i])
+            if self._terminations[i] or self._truncations[i]:
+                if final_obs is None:
+                    final_obs = np.full(n, None, dtype=object)
+                final_obs[i], finished[i], unsafe[i] = obs, True, info["unsafe"]
+                obs, _ = env.reset()
+            self._env_obs[i] = obs
+        self._observations = np.stack(self._env_obs).astype(self.single_observation_space.dtype, copy=False)
+        self._autoreset_envs = finished
+        infos = {"unsafe": np.zeros(n, dtype=bool), "_unsafe": ~finished}
+        if final_obs is not None:
+            infos.update(final_obs=final_obs, _final_obs=finished.copy(),
+                         final_info={"unsafe": unsafe, "_unsafe": finished.copy()})
+        return (self._observations.copy(), np.copy(self._rewards), np.copy(self._terminations),
+                np.copy(self._truncations), infos)
+
+
+def make_vector_env(env_id: str, num_envs: int, penalty: float | None = None, verbose: bool = True) -> SafeVectorEnv:
     """`num_envs` safety-wrapped envs with SAME_STEP autoreset: the terminal observation of a
     finished episode is in `info["final_obs"]` and the returned observation is already the reset one."""
     spec = resolve_env(env_id, verbose)
-    return gym.vector.SyncVectorEnv(
+    return SafeVectorEnv(
         [lambda: make_env(spec.gym_id, penalty, verbose=False) for _ in range(num_envs)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
