@@ -546,8 +546,9 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             obs = next_obs
             if args.shield and episodes_since_fit >= args.n_ss_update:  # L26-27
                 # Refit only if a failure arrived since the last fit; otherwise the forest would relearn
-                # the same unsafe set from a resampled safe reservoir (a documented deviation, for speed).
-                if shield.has_new_unsafe:
+                # the same unsafe set from a resampled safe reservoir. With epsilon = 1 the forest is never
+                # consulted, so it is fitted once, at the end (both documented deviations, for speed).
+                if shield.has_new_unsafe and query_shield:
                     fit_seconds += shield.fit()["seconds"]
                 episodes_since_fit = 0
         global_step += N
@@ -631,6 +632,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         f.write(serialization.to_bytes(actor_state.params))
     with open(run.path("critic.msgpack"), "wb") as f:
         f.write(serialization.to_bytes(critic_state.params))
+    if args.shield and shield.has_new_unsafe:  # the forest of the final memory, for the saved shield and rules
+        shield.fit()
     shield.save(run.path("shield.pkl"))
     with open(run.path("shield_rules.txt"), "w") as f:
         f.write(shield.rules())
