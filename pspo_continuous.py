@@ -24,6 +24,7 @@ raw observation, so there are no running statistics to save with the model or to
 
 from __future__ import annotations
 
+import pickle
 import sys
 import time
 from dataclasses import dataclass
@@ -504,15 +505,16 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         epoch_start, compile_before = time.perf_counter(), compile_seconds()
         good_counters = {"global_step": global_step, "cumulative_episodes": cum_episodes,
                          "cumulative_failures": cum_failures, "episodes_since_fit": episodes_since_fit}
+        # The shield changes during the epoch (record, fit): keep it as it was at the start (~5 ms).
         good_state = {"actor": to_host(actor_state), "critic": to_host(critic_state), "key": np.asarray(key),
-                      "shield": shield}
+                      "shield": pickle.dumps(shield)}
 
         def guard(phase, values=(), trees=()):
             """Stop on a non-finite loss or parameter, checkpointing the state the epoch started from."""
             try:
                 check_finite(phase, epoch, values, trees)
             except NonFiniteError:
-                run.save_checkpoint(epoch - 1, good_counters, **good_state)
+                run.save_checkpoint(epoch - 1, good_counters, **{**good_state, "shield": pickle.loads(good_state["shield"])})
                 raise
         ep_returns, ep_lengths, n_failures, n_fallbacks, fit_seconds = [], [], 0, 0, 0.0
 

@@ -1,0 +1,544 @@
+"""Write results/README.md and its figures from the run directories of benchmarks/run_grid.py.
+
+    python benchmarks/report.py                                    # results/runs -> results/README.md
+    python benchmarks/report.py --root /tmp/grid --out /tmp/grid_report/README.md
+
+Reads every `<root>/<env>/<cell>/seed<k>/<run>/` (config.json, metrics.csv, checkpoint.pkl) and
+reports only what is there:
+
+  * Table 2 of the paper reproduced: failed / total episodes over all of training
+    (cumulative_failures / cumulative_episodes of the last row), mean +- std over seeds, beside
+    the paper's numbers;
+  * PSPO against PPO (BASE1) per environment: the failure reduction against the paper's margin,
+    and whether PSPO's final return is within 5% of PPO's or better, stated as pass / falls short;
+  * every cell's final average return (mean `episodic_return` over the last 10 epochs), its
+    shield-free evaluation return and failure rate at the end (the last non-empty values);
+  * figures (PNG, beside the README): cumulative failures and average return vs epoch per
+    environment (the paper's Fig. 4 and 5), the epsilon sweep on InvertedPendulum (Fig. 3) and
+    the ablations, each with the mean over seeds and a min-max band;
+  * the commands that produced it (`<root>/grid_commands.jsonl`, written by the runner, and this
+    report's own command) and which runs are missing or incomplete.
+
+Only finished runs (every epoch logged, checkpoint at the last epoch) enter the numbers and figures;
+the others are listed. Standard deviations are over seeds with ddof=1 ("-" with one seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import math
+import os
+import shlex
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from run_grid import (COMMANDS_LOG, PAPER_ENVS, REPO, REQUEST, algo_of_cell, is_locked,  # noqa: E402
+                      read_request, run_status)
+
+# Table 2 of the paper (../shared/paper/pspo-paper.txt, "Table 2: ... number of safety infractions
+# vs. the total number of episodes ... for fixed number of training epochs"): failed / total
+# episodes; CartPole-v1 and InvertedPendulum-v2 100 epochs, the LunarLanders 200 (of 4000 steps).
+PAPER_TABLE2 = {
+    "ppo": {"CartPole-v1": (813, 1510), "InvertedPendulum-v2": (1807, 2120), "LunarLander-v2": (552, 1108),
+            "LunarLanderContinuous-v2": (591, 1417)},
+    "sac": {"InvertedPendulum-v2": (2056, 2397), "LunarLanderContinuous-v2": (307, 891)},
+    "vpg": {"CartPole-v1": (5011, 5054), "InvertedPendulum-v2": (7038, 7038), "LunarLander-v2": (2092, 3682),
+            "LunarLanderContinuous-v2": (1107, 2282)},
+    "pspo": {"CartPole-v1": (715, 1408), "InvertedPendulum-v2": (1505, 1823), "LunarLander-v2": (421, 1144),
+             "LunarLanderContinuous-v2": (263, 1099)},
+}
+PAPER_EPOCHS = {"CartPole-v1": 100, "InvertedPendulum-v2": 100, "LunarLander-v2": 200, "LunarLanderContinuous-v2": 200}
+PAPER_STEPS = 4000
+# PSPO's failure reduction relative to PPO in the paper: 1 - failed(PSPO) / failed(PPO) of Table 2
+# (CartPole 12%, InvertedPendulum 17%, LunarLander 24%, LunarLanderContinuous 55%).
+PAPER_MARGIN = {env: 1 - PAPER_TABLE2["pspo"][env][0] / PAPER_TABLE2["ppo"][env][0] for env in PAPER_ENVS}
+RETURN_TOLERANCE = 0.05  # PSPO's final return must be within 5% of PPO's, or better
+LAST_EPOCHS = 10  # final return: mean episodic_return over this many last epochs
+
+TABLE2_ALGOS = ("ppo", "sac", "vpg", "pspo")  # the paper's column order
+LABELS = {"ppo": "BASE1 (PPO)", "sac": "BASE2 (SAC)", "vpg": "BASE3 (VPG)", "pspo": "PSPO",
+          "shield_only": "shield only (--no-aux)", "aux_only": "aux only (--no-shield)"}
+COLORS = {"ppo": "tab:blue", "sac": "tab:green", "vpg": "tab:gray", "pspo": "tab:red", "shield_only": "tab:orange",
+          "aux_only": "tab:purple"}
+
+
+# -- Reading ---------------------------------------------------------------------------------------
+def read_metrics(path: str) -> dict[str, np.ndarray]:
+    """metrics.csv as column -> float array, one entry per epoch in epoch order (empty cells are NaN)."""
+    with open(path, newline="") as f:
+        rows = []
+        for row in csv.DictReader(f):
+            try:
+                int(row["epoch"])
+            except (KeyError, TypeError, ValueError):
+                continue  # a torn last line
+            rows.append(row)
+    rows.sort(key=lambda r: int(r["epoch"]))
+    columns = list(rows[0]) if rows else []
+
+    def num(v):
+        try:
+            return float(v)
+        except (TypeError, ValueError):
+            return math.nan
+
+    return {c: np.array([num(r.get(c)) for r in rows], dtype=float) for c in columns}
+
+
+def _last_finite(a) -> float:
+    a = np.asarray(a, dtype=float)
+    finite = a[np.isfinite(a)]
+    return float(finite[-1]) if finite.size else math.nan
+
+
+def run_summary(m: dict[str, np.ndarray], last: int = LAST_EPOCHS) -> dict[str, float]:
+    """One run's numbers: failed / total episodes over all of training (the last row's cumulative
+    counts), final return (mean episodic_return over the last `last` epochs, epochs without a
+    finished episode left out), and the last non-empty shield-free evaluation."""
+    ret = m.get("episodic_return", np.array([]))[-last:]
+    ret = ret[np.isfinite(ret)]
+    return {
+        "failures": float(m["cumulative_failures"][-1]),
+        "episodes": float(m["cumulative_episodes"][-1]),
+        "failure_fraction": float(m["cumulative_failures"][-1] / m["cumulative_episodes"][-1])
+        if m["cumulative_episodes"][-1] > 0 else math.nan,
+        "final_return": float(ret.mean()) if ret.size else math.nan,
+        "eval_return": _last_finite(m.get("eval_return", [])),
+        "eval_failure_rate": _last_finite(m.get("eval_failure_rate", [])),
+    }
+
+
+def mean_std(values) -> tuple[float, float, int]:
+    """Mean and sample std (ddof=1; NaN with fewer than two values) over the finite values, and their count."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return math.nan, math.nan, 0
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size)
+
+
+def aggregate(summaries: list[dict]) -> dict[str, tuple[float, float, int]]:
+    keys = summaries[0].keys() if summaries else ()
+    return {k: mean_std([s[k] for s in summaries]) for k in keys}
+
+
+def curve_band(runs: list[dict[str, np.ndarray]], column: str):
+    """Per epoch over seeds: (epochs, mean, min, max), NaN-aware (a seed without the epoch or
+    without a value there is left out of that epoch)."""
+    epochs = sorted({int(e) for m in runs for e in m["epoch"]})
+    if not epochs:
+        return np.array([]), np.array([]), np.array([]), np.array([])
+    index = {e: i for i, e in enumerate(epochs)}
+    grid = np.full((len(runs), len(epochs)), np.nan)
+    for r, m in enumerate(runs):
+        for e, v in zip(m["epoch"], m.get(column, np.full(len(m["epoch"]), np.nan))):
+            grid[r, index[int(e)]] = v
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.array(epochs), np.nanmean(grid, 0), np.nanmin(grid, 0), np.nanmax(grid, 0)
+
+
+def pspo_vs_ppo(pspo: dict, ppo: dict, env: str) -> dict:
+    """Failure reduction 1 - failed(PSPO) / failed(PPO) (means over seeds) against the paper's margin,
+    and whether PSPO's final return is at least PPO's minus 5% of |PPO's|."""
+    reduction = 1 - pspo["failures"][0] / ppo["failures"][0] if ppo["failures"][0] > 0 else math.nan
+    margin = PAPER_MARGIN.get(env, math.nan)
+    r_pspo, r_ppo = pspo["final_return"][0], ppo["final_return"][0]
+    return_ok = bool(np.isfinite(r_pspo) and np.isfinite(r_ppo) and r_pspo >= r_ppo - RETURN_TOLERANCE * abs(r_ppo))
+    return {"reduction": reduction, "margin": margin, "fewer_failures": bool(reduction > 0),
+            "meets_margin": bool(np.isfinite(margin) and reduction >= margin),
+            "return_pspo": r_pspo, "return_ppo": r_ppo, "return_ok": return_ok}
+
+
+class RunInfo:
+    def __init__(self, env, cell, seed, seed_dir):
+        self.env, self.cell, self.seed, self.seed_dir = env, cell, seed, seed_dir
+        self.request = read_request(seed_dir)
+        self.algo = (self.request or {}).get("algo") or algo_of_cell(cell)
+        self.config, self.metrics = {}, None
+        self.target = (self.request or {}).get("epochs")
+        status = run_status(seed_dir, self.target or 0)  # without a target: only to find the run directory
+        if status.run_dir:
+            try:
+                with open(os.path.join(status.run_dir, "config.json")) as f:
+                    self.config = json.load(f)
+            except (OSError, ValueError):
+                pass
+        if self.target is None and self.config.get("epochs"):
+            self.target = int(self.config["epochs"])
+            status = run_status(seed_dir, self.target)
+        self.status, self.run_dir = status, status.run_dir
+        self.running = is_locked(seed_dir)
+        self.finished = status.state == "finished"
+        if self.finished:
+            self.metrics = read_metrics(os.path.join(self.run_dir, "metrics.csv"))
+            if not len(self.metrics.get("epoch", [])):
+                self.finished = False
+
+    @property
+    def budget(self) -> tuple:
+        return self.config.get("epochs"), self.config.get("steps_per_epoch")
+
+    def describe(self) -> str:
+        s = self.status.describe(self.target or 0)
+        return s + (", running now" if self.running else "")
+
+
+def discover(root: str) -> list[RunInfo]:
+    runs = []
+    if not os.path.isdir(root):
+        return runs
+    for env in sorted(os.listdir(root)):
+        env_dir = os.path.join(root, env)
+        if not os.path.isdir(env_dir):
+            continue
+        for cell in sorted(os.listdir(env_dir)):
+            cell_dir = os.path.join(env_dir, cell)
+            if not os.path.isdir(cell_dir):
+                continue
+            for name in os.listdir(cell_dir):
+                if name.startswith("seed") and name[4:].isdigit() and os.path.isdir(os.path.join(cell_dir, name)):
+                    runs.append(RunInfo(env, cell, int(name[4:]), os.path.join(cell_dir, name)))
+    runs.sort(key=lambda r: (r.env, r.cell, r.seed))
+    return runs
+
+
+def read_commands(root: str) -> list[dict]:
+    try:
+        with open(os.path.join(root, COMMANDS_LOG)) as f:
+            return [json.loads(line) for line in f if line.strip()]
+    except (OSError, ValueError):
+        return []
+
+
+# -- Formatting ------------------------------------------------------------------------------------
+def fmt(mean, std=math.nan, digits=1) -> str:
+    if not np.isfinite(mean):
+        return "-"
+    return f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if np.isfinite(std) else "")
+
+
+def pct(x) -> str:
+    return f"{100 * x:.1f}%" if np.isfinite(x) else "-"
+
+
+def _env_rank(env):
+    return (PAPER_ENVS.index(env) if env in PAPER_ENVS else len(PAPER_ENVS), env)
+
+
+def env_order(envs):
+    return sorted(envs, key=_env_rank)
+
+
+def cell_order(cells):
+    order = list(TABLE2_ALGOS) + ["shield_only", "aux_only"]
+    return sorted(cells, key=lambda c: (order.index(algo_of_cell(c)) if algo_of_cell(c) in order else 99, c))
+
+
+# -- Figures ---------------------------------------------------------------------------------------
+def _plot_lines(ax, lines, column, ylabel):
+    """lines: [(label, color, [metrics of each seed])]."""
+    for label, color, runs in lines:
+        x, mean, lo, hi = curve_band(runs, column)
+        if not x.size:
+            continue
+        ax.plot(x, mean, color=color, label=f"{label} (n={len(runs)})")
+        if len(runs) > 1:
+            ax.fill_between(x, lo, hi, color=color, alpha=0.2, linewidth=0)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+
+
+def figure_per_env(path, panels, column, ylabel, title):
+    """panels: [(env, lines)]; one subplot per environment."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(panels)
+    cols = min(n, 2)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 4.2 * rows), squeeze=False)
+    for ax, (env, lines) in zip(axes.flat, panels):
+        _plot_lines(ax, lines, column, ylabel)
+        ax.set_title(env)
+        ax.legend(fontsize=8)
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    fig.suptitle(title + " (mean over seeds, band: min-max)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def figure_columns(path, lines, columns, title):
+    """One subplot per (column, ylabel), the same lines in each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(columns), figsize=(6.4 * len(columns), 4.2), squeeze=False)
+    for ax, (column, ylabel) in zip(axes.flat, columns):
+        _plot_lines(ax, lines, column, ylabel)
+        ax.legend(fontsize=8)
+    fig.suptitle(title + " (mean over seeds, band: min-max)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# -- The report ------------------------------------------------------------------------------------
+def build(root: str, out: str, command: str) -> str:
+    out_dir = os.path.dirname(os.path.abspath(out))
+    os.makedirs(out_dir, exist_ok=True)
+    runs = discover(root)
+    done = [r for r in runs if r.finished]
+    cells = {}  # (env, cell) -> [RunInfo]
+    for r in done:
+        cells.setdefault((r.env, r.cell), []).append(r)
+    stats = {key: aggregate([run_summary(r.metrics) for r in rs]) for key, rs in cells.items()}
+    envs = env_order({e for e, _ in cells})
+    md = []
+    w = md.append
+    w("# Results\n")
+    w(f"Generated by `benchmarks/report.py` on {datetime.datetime.now().isoformat(timespec='seconds')} from "
+      f"`{display_path(root)}`: {len(done)} finished run(s) of {len(runs)} run director(y/ies) found. "
+      "Do not edit by hand; rerun the report. Only finished runs (every epoch logged, checkpoint at the "
+      "last epoch) enter the numbers and figures. Mean ± std over seeds (sample std, ddof=1; no std with "
+      "one seed); `n` is the number of seeds.\n")
+    resumed = [r for r in done if r.config.get("resumed")]
+    if resumed:
+        w(f"{len(resumed)} of the finished runs were interrupted and resumed from a checkpoint (the scripts "
+          "restart the episodes in progress at the checkpoint, so such a run is not bit-identical to an "
+          "uninterrupted one).\n")
+
+    # Table 2
+    w("## Table 2: failed / total episodes over all of training\n")
+    w("Failed episodes (ended by a Table 1 violation) / all finished episodes, summed over training: the "
+      "last row's `cumulative_failures` / `cumulative_episodes`. The paper reports one number per cell "
+      "(its seeds are not stated).\n")
+    w("| environment | algorithm | n | budget (epochs × steps) | failed | total | failed / total | paper failed / total |")
+    w("|---|---|---|---|---|---|---|---|")
+    budget_notes = set()
+    for env in env_order(set(envs) | set(PAPER_ENVS)):
+        for algo in TABLE2_ALGOS:
+            paper = PAPER_TABLE2.get(algo, {}).get(env)
+            s = stats.get((env, algo))
+            if s is None and paper is None:
+                continue
+            paper_txt = f"{paper[0]} / {paper[1]} ({pct(paper[0] / paper[1])})" if paper else "-"
+            if s is None:
+                w(f"| {env} | {LABELS[algo]} | 0 | - | - | - | no finished run | {paper_txt} |")
+                continue
+            budgets = sorted({r.budget for r in cells[(env, algo)]}, key=str)
+            btxt = ", ".join(f"{e} × {st}" for e, st in budgets)
+            if env in PAPER_EPOCHS and budgets != [(PAPER_EPOCHS[env], PAPER_STEPS)]:
+                btxt += " ⚠"
+                budget_notes.add(env)
+            w(f"| {env} | {LABELS[algo]} | {s['failures'][2]} | {btxt} | {fmt(*s['failures'][:2])} | "
+              f"{fmt(*s['episodes'][:2])} | {pct(s['failure_fraction'][0])} | {paper_txt} |")
+    w("")
+    if budget_notes:
+        w(f"⚠ the training budget differs from the paper's ({', '.join(f'{e} {PAPER_EPOCHS[e]} × {PAPER_STEPS}' for e in env_order(budget_notes))}): "
+          "those rows are not comparable with the paper's numbers.\n")
+
+    # PSPO vs PPO
+    w("## PSPO against BASE1 (PPO)\n")
+    w(f"Failure reduction = 1 − failed(PSPO) / failed(PPO), means over seeds, against the paper's own margin "
+      f"(from its Table 2). Return: PSPO's final return (mean `episodic_return` over the last {LAST_EPOCHS} "
+      f"epochs, penalty included) must be at least PPO's minus {RETURN_TOLERANCE:.0%} of |PPO's|.\n")
+    verdict_rows = []
+    for env in envs:
+        if (env, "pspo") not in stats or (env, "ppo") not in stats:
+            continue
+        c = pspo_vs_ppo(stats[(env, "pspo")], stats[(env, "ppo")], env)
+        n = (stats[(env, "pspo")]["failures"][2], stats[(env, "ppo")]["failures"][2])
+        verdict_rows.append((env, c, n))
+    if verdict_rows:
+        w("| environment | n (PSPO, PPO) | failure reduction | paper's margin | failures | final return PSPO / PPO | return | verdict |")
+        w("|---|---|---|---|---|---|---|---|")
+        for env, c, n in verdict_rows:
+            fail_txt = ("pass" if c["meets_margin"] else
+                        ("falls short (fewer failures, below the paper's margin)" if c["fewer_failures"]
+                         else "falls short (no fewer failures than PPO)"))
+            ret_txt = "pass" if c["return_ok"] else "falls short"
+            verdict = "pass" if c["meets_margin"] and c["return_ok"] else "falls short"
+            w(f"| {env} | {n[0]}, {n[1]} | {pct(c['reduction'])} | {pct(c['margin'])} | {fail_txt} | "
+              f"{fmt(c['return_pspo'])} / {fmt(c['return_ppo'])} | {ret_txt} | **{verdict}** |")
+        w("")
+        for env, c, n in verdict_rows:
+            w(f"- **{env}**: PSPO " + (f"had {pct(c['reduction'])} fewer failed episodes than PPO"
+                                       if c["fewer_failures"] else
+                                       f"had {pct(-c['reduction'])} more failed episodes than PPO")
+              + f" (the paper: {pct(c['margin'])} fewer), which "
+              + ("meets" if c["meets_margin"] else "falls short of") + " the paper's margin; its final return "
+              + f"{fmt(c['return_pspo'])} vs PPO's {fmt(c['return_ppo'])} "
+              + ("is within 5% of PPO's or better." if c["return_ok"] else "is more than 5% below PPO's.")
+              + (f" Only {min(n)} seed(s)." if min(n) < 5 else "")
+              + (" The budget differs from the paper's." if env in budget_notes else ""))
+        w("")
+    else:
+        w("No environment has finished PSPO and PPO runs yet.\n")
+
+    # All cells
+    w("## Every cell: final return and shield-free evaluation\n")
+    w(f"Final return: mean `episodic_return` over the last {LAST_EPOCHS} epochs of each run (the return the agent "
+      "optimises, penalty included), then mean ± std over seeds. Evaluation: the actor alone, greedy, without "
+      "the shield, at the end of training (the last non-empty `eval_return`, `eval_failure_rate`).\n")
+    if cells:
+        w("| environment | cell | n | budget | failed / total | final return | eval return | eval failure rate |")
+        w("|---|---|---|---|---|---|---|---|")
+        for env in envs:
+            for cell in cell_order([c for e, c in cells if e == env]):
+                s = stats[(env, cell)]
+                budgets = ", ".join(f"{e} × {st}" for e, st in sorted({r.budget for r in cells[(env, cell)]}, key=str))
+                w(f"| {env} | `{cell}` | {s['failures'][2]} | {budgets} | {fmt(s['failures'][0], digits=0)} / "
+                  f"{fmt(s['episodes'][0], digits=0)} | {fmt(*s['final_return'][:2])} | "
+                  f"{fmt(*s['eval_return'][:2])} | {fmt(*s['eval_failure_rate'][:2], digits=2)} |")
+        w("")
+    else:
+        w("No finished run yet.\n")
+
+    # Figures
+    figures = []
+
+    def lines_for(env, cell_list):
+        return [(LABELS.get(algo_of_cell(c), c), COLORS.get(algo_of_cell(c)), [r.metrics for r in cells[(env, c)]])
+                for c in cell_list if (env, c) in cells]
+
+    t2_panels = [(env, lines_for(env, TABLE2_ALGOS)) for env in envs]
+    t2_panels = [(e, l) for e, l in t2_panels if l]
+    if t2_panels:
+        figure_per_env(os.path.join(out_dir, "fig4_cumulative_failures.png"), t2_panels, "cumulative_failures",
+                       "cumulative failed episodes", "Fig. 4: cumulative safety violations")
+        figure_per_env(os.path.join(out_dir, "fig5_average_return.png"), t2_panels, "episodic_return",
+                       "average episodic return", "Fig. 5: average episodic return")
+        figures += [("Cumulative failed episodes vs epoch (paper Fig. 4)", "fig4_cumulative_failures.png"),
+                    ("Average episodic return vs epoch (paper Fig. 5)", "fig5_average_return.png")]
+    ip = "InvertedPendulum-v2"
+    eps_cells = [c for e, c in cells if e == ip and algo_of_cell(c) == "pspo" and c.startswith("pspo_eps")]
+    if eps_cells:
+        by_eps = {}
+        for c in eps_cells:
+            by_eps.setdefault(cells[(ip, c)][0].config.get("epsilon"), c)
+        if (ip, "pspo") in cells and cells[(ip, "pspo")][0].config.get("epsilon") not in by_eps:
+            by_eps[cells[(ip, "pspo")][0].config.get("epsilon")] = "pspo"
+        cmap = __import__("matplotlib").colormaps["viridis"]
+        order = sorted(by_eps, key=lambda x: (x is None, x))
+        lines = [(f"ε = {eps}" + (" (cell pspo)" if by_eps[eps] == "pspo" else ""),
+                  cmap(i / max(1, len(order) - 1)), [r.metrics for r in cells[(ip, by_eps[eps])]])
+                 for i, eps in enumerate(order)]
+        figure_columns(os.path.join(out_dir, "fig3_epsilon_sweep.png"), lines,
+                       [("cumulative_failures", "cumulative failed episodes"),
+                        ("episodic_return", "average episodic return")],
+                       "Fig. 3: PSPO on InvertedPendulum, safety bound ε")
+        figures.append(("Epsilon sweep on InvertedPendulum (paper Fig. 3)", "fig3_epsilon_sweep.png"))
+    abl_envs = [e for e in envs if any((e, c) in cells for c in ("shield_only", "aux_only"))]
+    if abl_envs:
+        panels = [(e, lines_for(e, ("ppo", "shield_only", "aux_only", "pspo"))) for e in abl_envs]
+        figure_per_env(os.path.join(out_dir, "fig_ablations_cumulative_failures.png"), panels, "cumulative_failures",
+                       "cumulative failed episodes", "Ablations: cumulative safety violations")
+        figure_per_env(os.path.join(out_dir, "fig_ablations_average_return.png"), panels, "episodic_return",
+                       "average episodic return", "Ablations: average episodic return")
+        figures += [("Ablations: cumulative failed episodes", "fig_ablations_cumulative_failures.png"),
+                    ("Ablations: average episodic return", "fig_ablations_average_return.png")]
+    w("## Figures\n")
+    if figures:
+        for title, name in figures:
+            w(f"### {title}\n\n![{title}]({name})\n")
+    else:
+        w("No figure: no finished run yet.\n")
+
+    # Missing and incomplete
+    w("## Missing and incomplete runs\n")
+    invocations = read_commands(root)
+    expected = {(e, c, int(s)): int(ep) for inv in invocations for e, c, s, ep in inv.get("runs", [])}
+    found = {(r.env, r.cell, r.seed): r for r in runs}
+    missing = []
+    for key in sorted(set(expected) | set(found), key=lambda k: (_env_rank(k[0]), k)):
+        r = found.get(key)
+        if r is None:
+            missing.append((key, "not started"))
+        elif not r.finished:
+            missing.append((key, r.describe()))
+    if not invocations:
+        w(f"`{COMMANDS_LOG}` is missing under the root, so the intended grid is unknown; listed are only "
+          "the run directories found that are not finished.\n")
+    if missing:
+        w(f"{len(missing)} of {len(set(expected) | set(found))} runs are not finished (not in the numbers above):\n")
+        w("| environment | cell | seed | status |")
+        w("|---|---|---|---|")
+        for (e, c, s), what in missing:
+            w(f"| {e} | `{c}` | {s} | {what} |")
+        w("")
+        w("Rerunning the runner command that planned them (below) starts the missing ones and resumes the "
+          "interrupted ones.\n")
+    else:
+        w("None: every planned run is finished.\n" if invocations else "None of the runs found is unfinished.\n")
+    table2_missing = [f"{LABELS[a]} on {e}" for e in PAPER_ENVS for a in TABLE2_ALGOS
+                      if e in PAPER_TABLE2[a] and (e, a) not in cells]
+    if table2_missing:
+        w("Table 2 cells without any finished run: " + ", ".join(table2_missing) + ".\n")
+
+    # Commands
+    w("## Commands\n")
+    w("The runner invocations that planned these runs (from `grid_commands.jsonl` under the root; run from "
+      "the repository root), then this report:\n")
+    w("```")
+    seen = set()
+    for inv in invocations:
+        if inv["command"] not in seen:
+            seen.add(inv["command"])
+            w(f"{inv['command']}    # {inv['time']}")
+    w(command)
+    w("```\n")
+    if done:
+        w("<details><summary>The training command of every finished run</summary>\n")
+        w("| run | command |")
+        w("|---|---|")
+        for r in done:
+            cmds = [r.config.get("command") or []] + [x.get("command") or [] for x in r.config.get("resumed", [])]
+            txt = " ; then ".join(f"`python {shlex.join(c)}`" for c in cmds if c)
+            w(f"| {r.env}/{r.cell}/seed{r.seed} | {txt} |")
+        w("\n</details>\n")
+    text = "\n".join(md)
+    with open(out, "w") as f:
+        f.write(text)
+    return text
+
+
+def display_path(path: str) -> str:
+    rel = os.path.relpath(os.path.abspath(path), REPO)
+    return rel if not rel.startswith("..") else os.path.abspath(path)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p.add_argument("--root", default="results/runs", help="the runner's --root (default: results/runs)")
+    p.add_argument("--out", default="results/README.md",
+                   help="the markdown file to write; the figures go beside it (default: results/README.md)")
+    args = p.parse_args(argv)
+    command = shlex.join(["python", "benchmarks/report.py", *argv])
+    if not os.path.isdir(args.root):
+        print(f"error: --root {args.root!r} is not a directory", file=sys.stderr)
+        return 2
+    build(args.root, args.out, command)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

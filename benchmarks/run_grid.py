@@ -1,0 +1,663 @@
+"""Run a grid of training runs (algorithms x environments x seeds), resumably, with N workers.
+
+    python benchmarks/run_grid.py --grid table2 --workers 2            # Table 2: pspo, ppo, vpg (+ sac)
+    python benchmarks/run_grid.py --grid ablations eps_sweep           # shield_only/aux_only; Fig. 3
+    python benchmarks/run_grid.py --algos pspo ppo --envs CartPole-v1 --seeds 1 2 \\
+        --epochs 2 --steps-per-epoch 200 --root /tmp/grid               # a quick check
+    python benchmarks/run_grid.py --algos pspo --envs InvertedPendulum-v2 \\
+        --variant "--epsilon 0.5" --variant "--epsilon 0.9"            # one cell per variant
+    python benchmarks/run_grid.py --grid table2 --dry-run              # status and command of every run
+
+Every run has ONE deterministic directory, `<root>/<env>/<cell>/seed<k>/`, where `cell` is the
+algorithm plus a tag for its extra flags (`pspo`, `ppo`, `pspo_eps0.7`). The training script is
+given `--output-dir <root>/<env>/<cell>/seed<k>` and creates its usual timestamped run directory
+inside it, the only subdirectory there; beside it the runner keeps `log.txt` (the script's
+stdout and stderr, appended over attempts), `grid.json` (what was asked for) and `.lock`.
+
+Rerunning the same command is always safe: a finished run (metrics.csv holds every epoch and its
+checkpoint is at the last epoch) is skipped, an interrupted one (a checkpoint short of the last
+epoch) is continued with `--resume`, and a run without a checkpoint is started afresh (a half-made
+run directory without a checkpoint is removed first). A run whose `.lock` is held (another runner,
+or a training process left over from a runner that was killed) is left alone. Asking for
+different flags or steps per epoch in an existing run directory is refused: use another --root.
+
+Ctrl-C (or SIGTERM) sends each training process one SIGTERM: it finishes its epoch, writes a
+checkpoint and exits; rerun the same command to continue. A second Ctrl-C stops them at once
+(their last checkpoint is intact), a third kills them.
+
+Algorithms: pspo (pspo_discrete.py / pspo_continuous.py by action space), ppo (the same script with
+--no-shield --no-aux: the paper's BASE1), shield_only (--no-aux), aux_only (--no-shield), vpg
+(baselines/vpg_*.py, BASE3), sac (baselines/sac_continuous.py, BASE2, continuous envs only).
+Every invocation (except --dry-run) is appended to `<root>/grid_commands.jsonl`, which
+benchmarks/report.py quotes and uses to list the runs that are still missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import fcntl
+import importlib.util
+import json
+import os
+import pickle
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections import deque
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# The paper's environment names (Table 2), used as directory names; any alias maps onto them.
+PAPER_ENVS = ("CartPole-v1", "InvertedPendulum-v2", "LunarLander-v2", "LunarLanderContinuous-v2")
+
+# algorithm -> (script for discrete actions, script for continuous actions, its own flags)
+ALGOS = {
+    "pspo": ("pspo_discrete.py", "pspo_continuous.py", ()),
+    "ppo": ("pspo_discrete.py", "pspo_continuous.py", ("--no-shield", "--no-aux")),  # BASE1
+    "shield_only": ("pspo_discrete.py", "pspo_continuous.py", ("--no-aux",)),
+    "aux_only": ("pspo_discrete.py", "pspo_continuous.py", ("--no-shield",)),
+    "vpg": ("baselines/vpg_discrete.py", "baselines/vpg_continuous.py", ()),  # BASE3
+    "sac": (None, "baselines/sac_continuous.py", ()),  # BASE2
+}
+
+EPS_SWEEP = ("0.5", "0.7", "0.8", "0.9", "1.0")  # Fig. 3 of the paper, InvertedPendulum
+
+# Named grids: lists of (algorithm, env, extra flags). sac is dropped on discrete envs.
+GRIDS = {
+    "table2": [(a, e, ()) for a in ("pspo", "ppo", "vpg", "sac") for e in PAPER_ENVS],
+    "ablations": [(a, e, ()) for a in ("shield_only", "aux_only") for e in PAPER_ENVS],
+    "eps_sweep": [("pspo", "InvertedPendulum-v2", ("--epsilon", x)) for x in EPS_SWEEP],
+}
+
+# Flags the runner sets itself (or that would break the layout); not accepted in --flags/--variant.
+RESERVED = {"env-id", "seed", "output-dir", "resume", "epochs", "steps-per-epoch", "quiet", "track"}
+# Short names in cell tags; any other flag appears under its own name.
+ABBREV = {"epsilon": "eps", "penalty": "pen", "n-ss-update": "nss", "n-max-samp": "nmax", "num-envs": "envs",
+          "shield-trees": "trees", "shield-memory": "mem", "shield-max-depth": "depth"}
+
+COMMANDS_LOG = "grid_commands.jsonl"
+REQUEST = "grid.json"
+LOG = "log.txt"
+LOCK = ".lock"
+CHECKPOINT = "checkpoint.pkl"
+
+
+class GridError(Exception):
+    pass
+
+
+# -- Environments ---------------------------------------------------------------------------------
+_SPECS = None
+
+
+def env_specs():
+    """shield/envs.py's ENV_SPECS, loaded from the file alone: the `shield` package would import jax
+    and scikit-learn (seconds) for what is a table lookup here."""
+    global _SPECS
+    if _SPECS is None:
+        try:
+            loader = importlib.util.spec_from_file_location("_grid_shield_envs", os.path.join(REPO, "shield", "envs.py"))
+            module = importlib.util.module_from_spec(loader)
+            sys.modules[loader.name] = module  # dataclasses resolve annotations through sys.modules
+            loader.loader.exec_module(module)
+        except Exception:  # envs.py grew package-relative imports: take the slow way
+            from shield import envs as module
+        _SPECS = module.ENV_SPECS
+    return _SPECS
+
+
+def env_spec(env_id: str):
+    for spec in env_specs():
+        if env_id == spec.gym_id or env_id in spec.aliases:
+            return spec
+    ids = [i for s in env_specs() for i in (*s.aliases, s.gym_id)]
+    raise GridError(f"unknown env id {env_id!r}; supported: {', '.join(ids)}")
+
+
+def canonical_env(env_id: str) -> str:
+    """The directory name of an env: the paper's name for the four paper envs, whatever alias was given."""
+    spec = env_spec(env_id)
+    for name in PAPER_ENVS:
+        if name == spec.gym_id or name in spec.aliases:
+            return name
+    return env_id
+
+
+# -- Cells ----------------------------------------------------------------------------------------
+def parse_flags(flags) -> list[tuple[str, str | None]]:
+    """['--epsilon', '0.7', '--no-shield', '--x=1'] -> [('epsilon', '0.7'), ('no-shield', None), ('x', '1')]."""
+    out, i, flags = [], 0, list(flags)
+    while i < len(flags):
+        tok = flags[i]
+        if not tok.startswith("--") or len(tok) < 3:
+            raise GridError(f"expected a --flag, got {tok!r} in {shlex.join(flags)!r}")
+        name, eq, value = tok[2:].partition("=")
+        name = name.replace("_", "-")
+        if not eq:
+            if i + 1 < len(flags) and not flags[i + 1].startswith("--"):
+                value, i = flags[i + 1], i + 1
+            else:
+                value = None
+        out.append((name, value))
+        i += 1
+    return out
+
+
+def flags_tag(flags) -> str:
+    """A short, filesystem-safe tag naming extra flags: ('--epsilon', '0.7') -> 'eps0.7'."""
+    parts = []
+    for name, value in parse_flags(flags):
+        part = ABBREV.get(name, name) + ("" if value is None else value)
+        parts.append(re.sub(r"[^A-Za-z0-9.+-]", "-", part))
+    return "_".join(parts)
+
+
+def cell_name(algo: str, flags=()) -> str:
+    tag = flags_tag(flags)
+    return f"{algo}_{tag}" if tag else algo
+
+
+def algo_of_cell(cell: str) -> str | None:
+    """The algorithm of a cell name (the longest algorithm name it starts with)."""
+    for algo in sorted(ALGOS, key=len, reverse=True):
+        if cell == algo or cell.startswith(algo + "_"):
+            return algo
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One run of the grid."""
+    algo: str
+    env: str  # the canonical (paper) name
+    seed: int
+    flags: tuple[str, ...] = ()  # extra flags (variant and common), part of the cell name
+    epochs: int = 0  # target epochs (the Table 2 budget unless overridden)
+    steps_per_epoch: int | None = None  # None: the script's default
+
+    @property
+    def cell(self) -> str:
+        return cell_name(self.algo, self.flags)
+
+    @property
+    def script(self) -> str:
+        discrete, continuous, _ = ALGOS[self.algo]
+        return discrete if env_spec(self.env).discrete else continuous
+
+    def seed_dir(self, root: str) -> str:
+        return os.path.join(root, self.env, self.cell, f"seed{self.seed}")
+
+    def request(self) -> dict:
+        """What grid.json records: the flags that decide the run's results."""
+        return {"algo": self.algo, "env": self.env, "cell": self.cell, "seed": self.seed, "script": self.script,
+                "flags": [*ALGOS[self.algo][2], *self.flags], "steps_per_epoch": self.steps_per_epoch,
+                "epochs": self.epochs}
+
+    def start_command(self, root: str, python: str = sys.executable, track: bool = False,
+                      checkpoint_every: int | None = None) -> list[str]:
+        cmd = [python, self.script, "--env-id", self.env, "--seed", str(self.seed), *ALGOS[self.algo][2],
+               *self.flags, "--epochs", str(self.epochs)]
+        if self.steps_per_epoch is not None:
+            cmd += ["--steps-per-epoch", str(self.steps_per_epoch)]
+        if checkpoint_every is not None:
+            cmd += ["--checkpoint-every", str(checkpoint_every)]
+        if track:
+            cmd += ["--track"]
+        return cmd + ["--output-dir", self.seed_dir(root), "--quiet"]
+
+    def resume_command(self, run_dir: str, python: str = sys.executable) -> list[str]:
+        return [python, self.script, "--resume", run_dir, "--epochs", str(self.epochs), "--quiet"]
+
+
+def plan(grids=(), algos=None, envs=None, seeds=(1, 2, 3, 4, 5), flags=(), variants=(), epochs=None,
+         steps_per_epoch=None) -> list[Job]:
+    """The runs asked for, in a useful order: seed by seed, so a partial grid has every cell early.
+    Named grids are restricted by `algos` / `envs`; without grids, it is `algos` x `envs`."""
+    for name, _ in parse_flags([*flags, *(x for v in variants for x in v)]):
+        if name in RESERVED:
+            raise GridError(f"--{name} is set by the runner (use its own option), not in --flags / --variant")
+    unknown = [a for a in (algos or ()) if a not in ALGOS]
+    if unknown:
+        raise GridError(f"unknown algorithm(s) {unknown}; choose from {sorted(ALGOS)}")
+    wanted_envs = None if envs is None else {canonical_env(e) for e in envs}
+    if grids:
+        base = []
+        for g in grids:
+            if g not in GRIDS:
+                raise GridError(f"unknown grid {g!r}; choose from {sorted(GRIDS)}")
+            base += [c for c in GRIDS[g] if (algos is None or c[0] in algos)
+                     and (wanted_envs is None or c[1] in wanted_envs)]
+    else:
+        if not algos:
+            raise GridError("give --grid or --algos")
+        base = [(a, e, ()) for a in algos for e in (wanted_envs_order(envs) if envs else PAPER_ENVS)]
+    cells, seen = [], set()
+    for algo, env, own in base:
+        env = canonical_env(env)
+        if ALGOS[algo][0 if env_spec(env).discrete else 1] is None:
+            continue  # sac has no discrete version
+        for variant in (variants or [()]):
+            key = (algo, env, (*own, *variant, *flags))
+            if key not in seen:
+                seen.add(key)
+                cells.append(key)
+    jobs = []
+    for seed in seeds:
+        for algo, env, extra in cells:
+            jobs.append(Job(algo, env, int(seed), tuple(extra),
+                            env_spec(env).epochs if epochs is None else int(epochs), steps_per_epoch))
+    return jobs
+
+
+def wanted_envs_order(envs):
+    out = []
+    for e in envs:
+        c = canonical_env(e)
+        if c not in out:
+            out.append(c)
+    return out
+
+
+# -- Status of a run directory ---------------------------------------------------------------------
+class _Stub:
+    """Stands for every class in a checkpoint, so that reading its epoch imports nothing."""
+
+    def __new__(cls, *args, **kwargs):
+        return object.__new__(cls)
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __call__(self, *args, **kwargs):
+        return _Stub()
+
+    def __setstate__(self, state):
+        pass
+
+    def append(self, x):
+        pass
+
+    def extend(self, xs):
+        pass
+
+    def __setitem__(self, key, value):
+        pass
+
+
+class _StubUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        return _Stub
+
+
+def checkpoint_epoch(path: str) -> int | None:
+    """The epoch of a checkpoint.pkl (shield/runs.py's save_checkpoint), None if unreadable."""
+    for unpickler in (_StubUnpickler, pickle.Unpickler):
+        try:
+            with open(path, "rb") as f:
+                payload = unpickler(f).load()
+            return int(payload["epoch"])
+        except Exception:
+            continue
+    return None
+
+
+def metrics_epochs(path: str) -> set[int]:
+    """The epochs logged in a metrics.csv (a torn last line is ignored)."""
+    import csv
+
+    epochs = set()
+    try:
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                try:
+                    epochs.add(int(row["epoch"]))
+                except (KeyError, TypeError, ValueError):
+                    pass
+    except OSError:
+        pass
+    return epochs
+
+
+@dataclasses.dataclass
+class Status:
+    state: str  # "finished" | "interrupted" | "fresh" | "ambiguous"
+    run_dir: str | None = None  # the training script's run directory inside seed<k>/
+    epoch: int | None = None  # epoch of its checkpoint
+    logged: int = 0  # epochs in its metrics.csv
+    stale: tuple[str, ...] = ()  # run directories without a checkpoint (removed before a fresh start)
+
+    def describe(self, target: int) -> str:
+        if self.state == "finished":
+            return f"finished ({target} epochs)"
+        if self.state == "interrupted":
+            return f"interrupted (checkpoint at epoch {self.epoch} of {target})" if self.epoch is not None \
+                else "interrupted (unreadable checkpoint)"
+        if self.state == "ambiguous":
+            return f"ambiguous: several run directories with a checkpoint in {os.path.dirname(self.run_dir)}"
+        return "not started" if not self.stale else "not started (a run directory without a checkpoint)"
+
+
+def run_status(seed_dir: str, target_epochs: int) -> Status:
+    """Classify `<root>/<env>/<cell>/seed<k>`: finished, interrupted (resume it), fresh (start it) or
+    ambiguous (more than one run directory with a checkpoint: left for a person to sort out)."""
+    if not os.path.isdir(seed_dir):
+        return Status("fresh")
+    children = sorted(os.path.join(seed_dir, d) for d in os.listdir(seed_dir)
+                      if os.path.isdir(os.path.join(seed_dir, d)) and not d.startswith("."))
+    with_ckpt = [d for d in children if os.path.isfile(os.path.join(d, CHECKPOINT))]
+    stale = tuple(d for d in children if d not in with_ckpt)
+    if not with_ckpt:
+        return Status("fresh", stale=stale)
+    if len(with_ckpt) > 1:
+        return Status("ambiguous", run_dir=with_ckpt[0], stale=stale)
+    run_dir = with_ckpt[0]
+    logged = metrics_epochs(os.path.join(run_dir, "metrics.csv"))
+    epoch = checkpoint_epoch(os.path.join(run_dir, CHECKPOINT))
+    complete = logged.issuperset(range(1, target_epochs + 1)) and epoch is not None and epoch >= target_epochs
+    return Status("finished" if complete else "interrupted", run_dir, epoch, len(logged), stale)
+
+
+def read_request(seed_dir: str) -> dict | None:
+    try:
+        with open(os.path.join(seed_dir, REQUEST)) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
+def request_conflict(old: dict | None, job: Job) -> str | None:
+    """Why an existing run cannot serve as `job` (other flags or steps per epoch), None if it can."""
+    if old is None:
+        return None
+    new = job.request()
+    for key in ("script", "flags", "steps_per_epoch"):
+        if old.get(key) != new[key]:
+            return f"it was started with {key}={old.get(key)!r}, this grid asks for {new[key]!r}"
+    return None
+
+
+def classify(job: Job, root: str) -> tuple[Status, str | None]:
+    """The run's status, and why its existing run directory cannot serve as `job` (None if it can)."""
+    seed_dir = job.seed_dir(root)
+    status = run_status(seed_dir, job.epochs)
+    conflict = None
+    if status.state in ("finished", "interrupted"):
+        conflict = request_conflict(read_request(seed_dir), job)
+        if conflict:
+            conflict = f"{seed_dir}: {conflict}; use another --root or remove that directory"
+    return status, conflict
+
+
+def try_lock(seed_dir: str):
+    """An fd holding the seed directory's exclusive lock, or None when another process holds it.
+    The training process inherits the fd, so the lock lives as long as the run, runner or not."""
+    fd = os.open(os.path.join(seed_dir, LOCK), os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def is_locked(seed_dir: str) -> bool:
+    if not os.path.isfile(os.path.join(seed_dir, LOCK)):
+        return False
+    fd = try_lock(seed_dir)
+    if fd is None:
+        return True
+    os.close(fd)
+    return False
+
+
+# -- Running ---------------------------------------------------------------------------------------
+def _tail(path: str, n: int = 6) -> str:
+    try:
+        with open(path, errors="replace") as f:
+            return "".join(f.readlines()[-n:]).rstrip()
+    except OSError:
+        return ""
+
+
+class Runner:
+    """Runs jobs with at most `workers` training processes at a time."""
+
+    def __init__(self, jobs, root, workers=1, track=False, checkpoint_every=None, progress=True, echo=print):
+        self.jobs, self.root, self.workers = list(jobs), root, max(1, int(workers))
+        self.track, self.checkpoint_every, self.progress, self.echo = track, checkpoint_every, progress, echo
+        self.stops = 0
+        self.running = {}  # Popen -> (job, lock fd, log file)
+        self.done, self.failed, self.skipped = [], [], []
+
+    # Ctrl-C / SIGTERM: forwarded once per press to every training process (their own sessions
+    # do not see the terminal's SIGINT, so each gets exactly the signals we send).
+    def _on_signal(self, signum, frame):
+        self.stops += 1
+        sig = signal.SIGTERM if self.stops <= 2 else signal.SIGKILL
+        for p in self.running:
+            try:
+                os.killpg(p.pid, sig)
+            except ProcessLookupError:
+                pass
+        what = {1: "each run checkpoints after its current epoch; Ctrl-C again to stop them now",
+                2: "stopping them now (their last checkpoint is intact); Ctrl-C again to kill them"}.get(self.stops,
+                                                                                                   "killed")
+        self.echo(f"[{signal.Signals(signum).name}] no new runs; waiting for {len(self.running)} running: {what}")
+
+    def _start(self, job: Job) -> str:
+        """Start or resume `job`; returns what happened ("started", "resumed", "finished", "busy", an error)."""
+        seed_dir = job.seed_dir(self.root)
+        os.makedirs(seed_dir, exist_ok=True)
+        fd = try_lock(seed_dir)
+        if fd is None:
+            return "busy"
+        try:
+            status, conflict = classify(job, self.root)  # again, now that no one else can change it
+            if conflict:
+                raise GridError(conflict)
+            if status.state == "finished":
+                os.close(fd)
+                return "finished"
+            if status.state == "ambiguous":
+                raise GridError(status.describe(job.epochs))
+            if status.state == "interrupted":
+                cmd, what = job.resume_command(status.run_dir), "resumed"
+            else:
+                for stale in status.stale:
+                    shutil.rmtree(stale)
+                with open(os.path.join(seed_dir, REQUEST), "w") as f:
+                    json.dump(job.request(), f, indent=2)
+                cmd, what = job.start_command(self.root, track=self.track,
+                                              checkpoint_every=self.checkpoint_every), "started"
+            log = open(os.path.join(seed_dir, LOG), "a")
+            log.write(f"\n=== {datetime.datetime.now().isoformat(timespec='seconds')} {what}: {shlex.join(cmd)}\n")
+            log.flush()
+            proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                    start_new_session=True, pass_fds=(fd,),
+                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        except BaseException:
+            os.close(fd)
+            raise
+        self.running[proc] = (job, fd, log)
+        return what
+
+    def _finish(self, proc) -> None:
+        job, fd, log = self.running.pop(proc)
+        rc = proc.returncode
+        log.write(f"=== exit status {rc}\n")
+        log.close()
+        os.close(fd)
+        seed_dir = job.seed_dir(self.root)
+        status = run_status(seed_dir, job.epochs)
+        name = f"{job.env}/{job.cell}/seed{job.seed}"
+        if status.state == "finished":
+            self.done.append(job)
+            self.echo(f"done     {name}")
+        elif rc == 130 or (self.stops and rc in (-signal.SIGTERM, -signal.SIGKILL)):
+            self.echo(f"stopped  {name}: {status.describe(job.epochs)}")
+        else:
+            self.failed.append(job)
+            self.echo(f"FAILED   {name} (exit status {rc}; {status.describe(job.epochs)}); "
+                      f"{os.path.join(seed_dir, LOG)} ends with:\n{_tail(os.path.join(seed_dir, LOG))}")
+
+    def run(self) -> int:
+        from tqdm import tqdm
+
+        pending, finished, n_resume = deque(), 0, 0
+        for job in self.jobs:
+            status, conflict = classify(job, self.root)
+            if conflict:
+                self.failed.append(job)
+                self.echo(f"FAILED   {job.env}/{job.cell}/seed{job.seed}: {conflict}")
+            elif status.state == "finished":
+                finished += 1
+            else:
+                pending.append(job)
+                n_resume += status.state == "interrupted"
+        self.echo(f"{len(self.jobs)} runs under {self.root}: {finished} finished, {n_resume} to resume, "
+                  f"{len(pending) - n_resume} to start; {self.workers} worker(s)")
+        bar = tqdm(total=len(self.jobs), initial=finished, unit="run", desc="grid", dynamic_ncols=True,
+                   disable=not self.progress, file=sys.stderr)
+        self.echo = bar.write if self.progress else self.echo
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            while self.running or (pending and not self.stops):
+                while pending and not self.stops and len(self.running) < self.workers:
+                    job = pending.popleft()
+                    name = f"{job.env}/{job.cell}/seed{job.seed}"
+                    try:
+                        what = self._start(job)
+                    except (GridError, OSError) as e:
+                        self.failed.append(job)
+                        self.echo(f"FAILED   {name}: {e}")
+                        continue
+                    if what == "finished":
+                        self.done.append(job)
+                        bar.update(1)
+                    elif what == "busy":
+                        self.skipped.append(job)
+                        self.echo(f"busy     {name}: another process holds its lock; left alone")
+                    else:
+                        self.echo(f"{what:8} {name}")
+                    bar.set_postfix(running=len(self.running), failed=len(self.failed), refresh=True)
+                for proc in [p for p in self.running if p.poll() is not None]:
+                    self._finish(proc)
+                    bar.n = finished + len(self.done)
+                    bar.set_postfix(running=len(self.running), failed=len(self.failed), refresh=True)
+                time.sleep(0.2)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            bar.close()
+        total_done = finished + len(self.done)
+        print(f"{total_done}/{len(self.jobs)} runs finished under {self.root}"
+              + (f"; {len(self.failed)} failed: " + ", ".join(f"{j.env}/{j.cell}/seed{j.seed}" for j in self.failed)
+                 if self.failed else "")
+              + (f"; {len(self.skipped)} busy (held by another process)" if self.skipped else ""), file=sys.stderr)
+        if self.stops:
+            print("interrupted: rerun the same command to continue (finished runs are skipped, "
+                  "interrupted ones resume from their checkpoint)", file=sys.stderr)
+            return 130
+        return 1 if self.failed else 0
+
+
+def log_invocation(root: str, jobs, argv) -> None:
+    os.makedirs(root, exist_ok=True)
+    entry = {"time": datetime.datetime.now().isoformat(timespec="seconds"),
+             "command": shlex.join(["python", os.path.relpath(os.path.abspath(__file__), REPO), *argv]),
+             "cwd": os.getcwd(),
+             "runs": [[j.env, j.cell, j.seed, j.epochs] for j in jobs]}
+    with open(os.path.join(root, COMMANDS_LOG), "a") as f:
+        f.write(json.dumps(entry) + "\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p.add_argument("--grid", nargs="+", default=[], choices=sorted(GRIDS),
+                   help="named grids: table2 (pspo, ppo, vpg on all four envs, sac on the continuous ones), "
+                        "ablations (shield_only, aux_only), eps_sweep (pspo on InvertedPendulum-v2, "
+                        f"--epsilon {' '.join(EPS_SWEEP)})")
+    p.add_argument("--algos", nargs="+", choices=sorted(ALGOS),
+                   help="algorithms (restricts --grid; without --grid: the cells are algos x envs)")
+    p.add_argument("--envs", nargs="+", help=f"environments (restricts --grid; default: {' '.join(PAPER_ENVS)})")
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5], help="seeds (default: 1 2 3 4 5)")
+    p.add_argument("--variant", action="append", default=[], metavar="FLAGS",
+                   help='extra flags making one cell per variant, e.g. --variant "--epsilon 0.7" (repeatable)')
+    p.add_argument("--flags", default="", metavar="FLAGS",
+                   help='extra flags for every run, part of the cell name, e.g. --flags "--num-envs 4"')
+    p.add_argument("--epochs", type=int, help="epochs per run (default: the Table 2 budget of each env)")
+    p.add_argument("--steps-per-epoch", type=int, help="env steps per epoch (default: the scripts' 4000)")
+    p.add_argument("--root", default="results/runs", help="where the run directories go (default: results/runs)")
+    p.add_argument("--workers", type=int, default=1, help="training processes at a time (default: 1)")
+    p.add_argument("--track", action="store_true", help="pass --track to new runs (wandb; respects WANDB_MODE)")
+    p.add_argument("--checkpoint-every", type=int, help="pass --checkpoint-every to new runs (scripts' default: 10)")
+    p.add_argument("--dry-run", action="store_true", help="print the status and command of every run, run nothing")
+    return p
+
+
+def _glue_flag_values(argv):
+    """`--variant --no-shield` -> `--variant=--no-shield`: argparse would read the value as an option."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] in ("--variant", "--flags") and i + 1 < len(argv):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(_glue_flag_values(argv))
+    try:
+        if args.workers < 1:
+            raise GridError("--workers must be >= 1")
+        for name in ("epochs", "steps_per_epoch"):
+            if getattr(args, name) is not None and getattr(args, name) < 1:
+                raise GridError(f"--{name.replace('_', '-')} must be positive")
+        jobs = plan(args.grid, args.algos, args.envs, args.seeds, shlex.split(args.flags),
+                    [tuple(shlex.split(v)) for v in args.variant], args.epochs, args.steps_per_epoch)
+    except GridError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not jobs:
+        print("error: the grid is empty (check --grid / --algos / --envs)", file=sys.stderr)
+        return 2
+    root = os.path.abspath(args.root)
+    if args.dry_run:
+        for job in jobs:
+            seed_dir = job.seed_dir(root)
+            status, conflict = classify(job, root)
+            if is_locked(seed_dir):
+                what, cmd = "running (lock held)", None
+            elif conflict:
+                what, cmd = f"conflict: {conflict}", None
+            elif status.state == "finished":
+                what, cmd = status.describe(job.epochs), None
+            elif status.state == "interrupted":
+                what, cmd = status.describe(job.epochs), job.resume_command(status.run_dir)
+            elif status.state == "ambiguous":
+                what, cmd = status.describe(job.epochs), None
+            else:
+                what, cmd = status.describe(job.epochs), job.start_command(root, track=args.track,
+                                                                           checkpoint_every=args.checkpoint_every)
+            print(f"# {job.env}/{job.cell}/seed{job.seed}: {what}")
+            if cmd:
+                print(shlex.join(cmd))
+        return 0
+    log_invocation(root, jobs, argv)
+    return Runner(jobs, root, args.workers, args.track, args.checkpoint_every).run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

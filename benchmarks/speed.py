@@ -1,0 +1,596 @@
+"""Speed of PSPO against its limits and its targets (issue 7), on the four paper environments.
+
+Run by hand, never part of the tests:
+
+    .venv/bin/python benchmarks/speed.py                        # all four envs, 4 measured epochs
+    .venv/bin/python benchmarks/speed.py --envs CartPole-v1 --quick  # a smoke test (1 measured epoch)
+    .venv/bin/python benchmarks/speed.py --run-dir runs/<a Table 2 run> --run-dir ...  # + fit share
+
+It prints a markdown report and writes it to --out (default benchmarks/SPEED.md):
+
+1. the limit: random actions (a seeded numpy rng over the action space) through the very vector
+   env and safety wrapper the scripts use (`make_vector_env`, the scripts' default num_envs), in
+   env steps per second, median of a few repeats;
+2. training speed: each script run as a subprocess for 1 warm-up + M measured epochs
+   (`--eval-every 0 --quiet --checkpoint-every 0`) in three variants run back to back, PSPO
+   (defaults), shield only (`--no-aux`) and the PPO ablation BASE1 (`--no-shield --no-aux`); where
+   the Table 1 epsilon is 1.0 (CartPole-v1, LunarLanderContinuous-v2), which never blocks and so
+   skips the shield query, PSPO with `--epsilon 0.85` as well. From metrics.csv: medians over the
+   measured epochs of sps (compile excluded), collect and update seconds, and the compile seconds;
+3. shield query: the compiled JAX predictor against sklearn's predict_proba on the same forest
+   (an AdaptiveShield with the scripts' default trees and memory, fitted on random-action data
+   that fills the memory cap), at the batch the scripts query, answers compared;
+4. shield refit: seconds per fit at the memory cap, and (with --run-dir) the share of a run's wall
+   time spent fitting;
+
+then checks the issue's targets (met / missed). Timings on a shared machine are inflated: the
+header records the load average before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import datetime
+import glob
+import importlib.util
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from functools import partial
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from shield import AdaptiveShield, forest_predict, make_vector_env, resolve_env, step_outcome  # noqa: E402
+from shield.runs import package_versions  # noqa: E402
+
+PAPER_ENVS = ("CartPole-v1", "LunarLander-v2", "InvertedPendulum-v2", "LunarLanderContinuous-v2")
+WARMUP_EPOCHS = 1
+EXTRA_EPSILON = 0.85  # measured as well where the Table 1 epsilon (1.0) never blocks
+COMMON_FLAGS = ("--eval-every", "0", "--quiet", "--checkpoint-every", "0")
+
+# Targets of issue 7.
+TARGET_PSPO_OVER_PPO = 0.70
+TARGET_CARTPOLE_PPO_SPS = 15_000
+TARGET_CARTPOLE_PSPO_SPS = 10_000
+TARGET_LLC_PSPO_SPS = 4_000
+TARGET_COLLECT_OVER_LIMIT = 0.25
+COLLECT_TARGET_ENVS = ("LunarLander-v3", "LunarLanderContinuous-v3", "InvertedPendulum-v5")
+TARGET_FIT_SHARE = 0.10
+TARGET_QUERY_SPEEDUP = 20.0
+
+
+def log(msg: str) -> None:
+    print(f"[speed {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def median(xs):
+    xs = [x for x in xs if x is not None]
+    return float(np.median(xs)) if xs else None
+
+
+def fmt(x, spec=",.0f", none="n/a"):
+    return none if x is None else format(x, spec)
+
+
+# -- the scripts' defaults ------------------------------------------------------------------------
+_ARGS_CACHE: dict = {}
+
+
+def script_for(spec) -> str:
+    return "pspo_discrete.py" if spec.discrete else "pspo_continuous.py"
+
+
+def script_defaults(script: str):
+    """The script's Args dataclass defaults (num_envs, steps_per_epoch, shield_trees, ...), read by
+    importing the script (its main() is behind `if __name__ == "__main__"`)."""
+    if script not in _ARGS_CACHE:
+        path = os.path.join(REPO, script)
+        mod_spec = importlib.util.spec_from_file_location(f"_speed_{script[:-3]}", path)
+        module = importlib.util.module_from_spec(mod_spec)
+        sys.modules[mod_spec.name] = module  # dataclasses look their module up while building Args
+        mod_spec.loader.exec_module(module)
+        _ARGS_CACHE[script] = module.Args()
+    return _ARGS_CACHE[script]
+
+
+# -- 1. the random-action limit ---------------------------------------------------------------------
+def random_actions(space, rng, n):
+    if hasattr(space, "n"):
+        return rng.integers(0, int(space.n), size=n)
+    return rng.uniform(space.low, space.high, size=(n, *space.shape)).astype(space.dtype)
+
+
+def random_limit(gym_id: str, num_envs: int, env_steps: int, repeats: int, seed: int) -> dict:
+    """Env steps per second with random actions through make_vector_env (the safety wrapper
+    included), median over `repeats` timed runs of `env_steps` env steps after a short warm-up."""
+    envs = make_vector_env(gym_id, num_envs, verbose=False)
+    space = envs.single_action_space
+    vec_steps = max(1, env_steps // num_envs)
+    rates = []
+    for r in range(repeats + 1):  # r == 0: warm-up
+        rng = np.random.default_rng(seed + r)
+        envs.reset(seed=seed + r)
+        actions = [random_actions(space, rng, num_envs) for _ in range(vec_steps if r else 20)]
+        start = time.perf_counter()
+        for a in actions:
+            envs.step(a)
+        elapsed = time.perf_counter() - start
+        if r:
+            rates.append(len(actions) * num_envs / elapsed)
+    envs.close()
+    return {"sps": median(rates), "all": rates, "env_steps": vec_steps * num_envs, "repeats": repeats}
+
+
+# -- 2. the scripts' training speed --------------------------------------------------------------
+def variants(spec) -> list[tuple[str, str, tuple[str, ...]]]:
+    """(key, label, extra flags), run back to back in this order."""
+    out = [("pspo", f"PSPO (defaults, Table 1 epsilon {spec.epsilon:g})", ())]
+    if spec.epsilon >= 1.0:
+        out.append(("pspo_eps", f"PSPO --epsilon {EXTRA_EPSILON}", ("--epsilon", str(EXTRA_EPSILON))))
+    out += [("shield_only", "shield only (--no-aux)", ("--no-aux",)),
+            ("ppo", "PPO ablation / BASE1 (--no-shield --no-aux)", ("--no-shield", "--no-aux"))]
+    return out
+
+
+def run_script(script: str, env_arg: str, flags: tuple[str, ...], epochs: int, measured: int, timeout: float,
+               keep_dir: str | None = None) -> dict:
+    """Run one training script for `epochs` epochs and summarise the last `measured` rows of its metrics.csv.
+    The run directory goes to a temporary folder, or under `keep_dir` when given."""
+    if keep_dir is not None:
+        os.makedirs(keep_dir, exist_ok=True)
+        where = contextlib.nullcontext(tempfile.mkdtemp(prefix="run_", dir=keep_dir))
+    else:
+        where = tempfile.TemporaryDirectory(prefix="pspo_speed_")
+    with where as out_dir:
+        cmd = [sys.executable, script, "--env-id", env_arg, "--epochs", str(epochs), *COMMON_FLAGS,
+               "--output-dir", out_dir, *flags]
+        shown = shlex.join(["python", script, "--env-id", env_arg, "--epochs", str(epochs), *COMMON_FLAGS, *flags])
+        start = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+            rc, err = proc.returncode, proc.stderr
+        except subprocess.TimeoutExpired as e:
+            err = e.stderr.decode(errors="replace") if isinstance(e.stderr, bytes) else (e.stderr or "")
+            rc = f"timeout after {timeout:.0f} s"
+        process_s = time.perf_counter() - start
+        result = {"command": shown, "process_seconds": process_s, "rc": rc, "output_dir": out_dir}
+        paths = glob.glob(os.path.join(out_dir, "*", "metrics.csv"))
+        rows = []
+        if paths:
+            with open(paths[0], newline="") as f:
+                rows = list(csv.DictReader(f))
+    if rc != 0 or len(rows) < epochs:
+        last = [line for line in (err or "").strip().splitlines() if line.strip()][-1:] or [""]
+        result["error"] = f"rc={rc}, {len(rows)} of {epochs} epochs; {last[0][:200]}"
+        return result
+    num = lambda r, k: float(r[k]) if r.get(k) not in (None, "") else None
+    meas = rows[-measured:]
+    steps = [num(r, "global_step") for r in rows]
+    steps_per_epoch = steps[0] if steps else None
+    collect = [num(r, "collect_seconds") for r in meas]
+    fit = [num(r, "shield_fit_seconds") or 0.0 for r in meas]
+    result.update({
+        "epochs": len(rows), "measured": len(meas), "steps_per_epoch": steps_per_epoch,
+        "sps": median(num(r, "sps") for r in meas),
+        # The same with the refits taken out too: the per-step cost alone (sps already excludes compile).
+        "sps_no_fit": median(steps_per_epoch / (steps_per_epoch / num(r, "sps") - (num(r, "shield_fit_seconds") or 0.0))
+                             for r in meas if num(r, "sps")),
+        "collect_s": median(collect),
+        "update_s": median(num(r, "update_seconds") for r in meas),
+        "collect_sps": median(steps_per_epoch / c for c in collect if c),
+        "collect_sps_no_fit": median(steps_per_epoch / (c - f) for c, f in zip(collect, fit) if c and c > f),
+        "compile_total_s": sum(num(r, "compile_seconds") or 0.0 for r in rows),
+        "compile_measured_s": sum(num(r, "compile_seconds") or 0.0 for r in meas),
+        "fit_measured_s": sum(fit),
+        "fits": int(num(rows[-1], "shield_fits") or 0),
+        "blocked_measured": int(sum(num(r, "blocked_candidates") or 0 for r in meas)),
+        "wall_time": num(rows[-1], "wall_time"),
+    })
+    return result
+
+
+# -- 3 and 4. shield query and refit -------------------------------------------------------------
+def sklearn_columns(shield: AdaptiveShield, x: np.ndarray) -> np.ndarray:
+    """predict_proba mapped to the shield's label columns (0 where a label was never seen)."""
+    proba = shield.forest.predict_proba(x)
+    classes = [int(c) for c in shield.forest.classes_]
+    out = np.zeros((len(x), len(shield.label_columns)))
+    for j, label in enumerate(shield.label_columns):
+        if label in classes:
+            out[:, j] = proba[:, classes.index(label)]
+    return out
+
+
+def median_us(fn, reps: int, warmup: int) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)) * 1e6
+
+
+def fill_shield(spec, defaults, seed: int, max_steps: int) -> tuple[AdaptiveShield, dict]:
+    """An AdaptiveShield with the script's defaults, fed random-action transitions through the
+    scripts' vector env until its safe reservoir is full (and it holds an unsafe sample)."""
+    E = defaults.num_envs
+    envs = make_vector_env(spec.gym_id, E, verbose=False)
+    space = envs.single_action_space
+    obs_dim = envs.single_observation_space.shape[0]
+    kind = {"n_actions": int(space.n)} if spec.discrete else {"action_dim": int(space.shape[0])}
+    shield = AdaptiveShield(obs_dim, **kind, epsilon=spec.epsilon, n_estimators=defaults.shield_trees,
+                            memory_cap=defaults.shield_memory, seed=seed, max_depth=defaults.shield_max_depth,
+                            feature_names=list(spec.obs_names))
+    rng = np.random.default_rng(seed)
+    obs, _ = envs.reset(seed=seed)
+    steps, start = 0, time.perf_counter()
+    while (shield.n_safe < shield.memory_cap or shield.n_unsafe == 0) and steps < max_steps:
+        actions = random_actions(space, rng, E)
+        next_obs, _, _, _, info = envs.step(actions)
+        unsafe, _ = step_outcome(info, E)
+        shield.record(obs, actions, unsafe)
+        obs, steps = next_obs, steps + E
+    envs.close()
+    return shield, {"random_steps": steps, "collect_s": time.perf_counter() - start,
+                    "low": getattr(space, "low", None), "high": getattr(space, "high", None)}
+
+
+def bench_shield(spec, defaults, seed: int, fit_repeats: int, reps: int, sklearn_reps: int) -> dict:
+    shield, info = fill_shield(spec, defaults, seed, max_steps=50 * defaults.shield_memory)
+    out = {"random_steps": info["random_steps"], "safe": shield.n_safe, "unsafe": shield.n_unsafe,
+           "memory_cap": shield.memory_cap, "trees": shield.n_estimators, "queries": [], "fit_s": []}
+    if shield.n_unsafe == 0:
+        out["error"] = f"no unsafe transition in {info['random_steps']} random steps"
+        return out
+    for _ in range(fit_repeats):  # 4. refit at the memory cap
+        fit = shield.fit()
+        out["fit_s"].append(fit["seconds"])
+    out["fit_median_s"] = median(out["fit_s"])
+    out["node_capacity"], out["depth_capacity"] = fit["node_capacity"], fit["depth_capacity"]
+
+    predict = jax.jit(partial(forest_predict, n_trees=shield.n_estimators))
+    rng = np.random.default_rng(seed + 1)
+    x_mem, _ = shield.memory()
+    E = defaults.num_envs
+    obs_rows = x_mem[rng.choice(len(x_mem), E, replace=False), : shield.obs_dim]
+    if spec.discrete:
+        batches = [(f"num_envs = {E} observations (every step)", obs_rows)]
+    else:
+        K = defaults.n_max_samp
+        space_low, space_high = info["low"], info["high"]
+        first = shield.features(obs_rows, rng.uniform(space_low, space_high, size=(E, shield.action_dim)))
+        all_obs = np.repeat(obs_rows, K, axis=0)
+        every = shield.features(all_obs, rng.uniform(space_low, space_high, size=(E * K, shield.action_dim)))
+        batches = [(f"num_envs = {E}, first candidate (every step)", first),
+                    (f"num_envs x n_max_samp = {E * K}, all candidates", every)]
+    for label, x in batches:
+        x = np.ascontiguousarray(x, np.float32)
+        xj = jnp.asarray(x)
+        compiled = np.asarray(predict(shield.arrays, xj).block_until_ready())
+        err = float(np.abs(compiled - sklearn_columns(shield, x)).max())
+        jax_us = median_us(lambda: predict(shield.arrays, xj).block_until_ready(), reps, 20)
+        sk_us = median_us(lambda: shield.forest.predict_proba(x), sklearn_reps, 3)
+        out["queries"].append({"batch": label, "rows": len(x), "jax_us": jax_us, "sk_us": sk_us,
+                               "speedup": sk_us / jax_us, "err": err})
+    return out
+
+
+def fit_share(run_dir: str) -> list[dict]:
+    """sum(shield_fit_seconds) / last wall_time of each metrics.csv in (or under) run_dir."""
+    if os.path.isfile(os.path.join(run_dir, "metrics.csv")):
+        paths = [os.path.join(run_dir, "metrics.csv")]
+    else:
+        paths = sorted(glob.glob(os.path.join(run_dir, "**", "metrics.csv"), recursive=True))
+    if not paths:
+        return [{"path": run_dir, "error": "no metrics.csv in or under it"}]
+    out = []
+    for path in paths:
+        d = os.path.dirname(path)
+        try:
+            with open(path, newline="") as f:
+                rows = list(csv.DictReader(f))
+            config = {}
+            if os.path.isfile(os.path.join(d, "config.json")):
+                with open(os.path.join(d, "config.json")) as f:
+                    config = json.load(f)
+            if not rows or "shield_fit_seconds" not in rows[0]:
+                out.append({"path": d, "error": "no shield_fit_seconds column (not a PSPO run)"})
+                continue
+            fit = sum(float(r["shield_fit_seconds"] or 0.0) for r in rows)
+            wall = float(rows[-1]["wall_time"])
+            flags = [("no shield" if config.get("shield") is False else None),
+                     ("no aux" if config.get("aux") is False else None)]
+            env = config.get("gym_id") or config.get("env_id", "?")
+            try:
+                budget = resolve_env(env, verbose=False).epochs
+            except ValueError:
+                budget = None
+            # A Table 2 run: the env's whole Table 2 budget at 4000 steps per epoch, every epoch logged.
+            table2 = (budget is not None and len(rows) == budget and config.get("steps_per_epoch", 4000) == 4000)
+            out.append({"path": d, "env": env, "table2": table2, "table2_budget": budget,
+                        "epochs": len(rows), "budget": config.get("epochs"), "epsilon": config.get("epsilon"),
+                        "flags": ", ".join(f for f in flags if f), "fit_s": fit, "wall_s": wall,
+                        "share": fit / wall if wall > 0 else None})
+        except (OSError, ValueError, KeyError) as e:
+            out.append({"path": d, "error": f"{type(e).__name__}: {e}"})
+    return out
+
+
+# -- report ---------------------------------------------------------------------------------------
+def verdict(ok) -> str:
+    return "n/a" if ok is None else ("**met**" if ok else "**missed**")
+
+
+def build_report(ctx: dict) -> str:
+    L = []
+    add = L.append
+    add("# PSPO-JAX speed (issue 7)")
+    add("")
+    add(f"- date: {ctx['date']}")
+    add(f"- command: `{ctx['command']}`")
+    add(f"- machine: {ctx['platform']}, {ctx['cpus']} CPUs, jax backend {ctx['backend']}")
+    add(f"- load average (1, 5, 15 min): before {ctx['load_before']}, after {ctx['load_after']} "
+        f"(timings are inflated when other work shares the cores)")
+    add(f"- packages: {', '.join(f'{k} {v}' for k, v in ctx['versions'].items())}")
+    add(f"- {WARMUP_EPOCHS} warm-up + {ctx['measured']} measured epoch(s) per training run; "
+        f"benchmark wall time {ctx['total_s']:.0f} s")
+    add("")
+    add("Scripts' defaults used: " + "; ".join(
+        f"{s}: num_envs {d.num_envs}, steps_per_epoch {d.steps_per_epoch}, shield_trees {d.shield_trees}, "
+        f"shield_memory {d.shield_memory}, n_max_samp {d.n_max_samp}" for s, d in ctx["defaults"].items()))
+    add("")
+
+    add("## 1. Limit: random actions through make_vector_env (safety wrapper included)")
+    add("")
+    add("| env | num_envs | env steps/s (median) | repeats x env steps | all repeats |")
+    add("|---|---:|---:|---:|---|")
+    for env, r in ctx["envs"].items():
+        lim = r["limit"]
+        add(f"| {env} | {r['num_envs']} | {fmt(lim['sps'])} | {lim['repeats']} x {lim['env_steps']} | "
+            f"{', '.join(fmt(x) for x in lim['all'])} |")
+    add("")
+
+    add("## 2. Training speed (scripts as subprocesses, variants of an env back to back)")
+    add("")
+    add("Medians over the measured epochs. sps excludes compile time; collect and update seconds do not "
+        "(see the compile columns). collect steps/s = steps per epoch / collect seconds (the shield refits "
+        "happen inside collection; the column after it leaves them out). vs PPO: sps / the PPO ablation's sps. "
+        "fits: shield fits in the whole run; blocked: candidates the shield refused in the measured epochs.")
+    add("")
+    add(f"The measured epochs are epochs {WARMUP_EPOCHS + 1}-{WARMUP_EPOCHS + ctx['measured']} of a run: early "
+        "training, where episodes are short, the shield refits often (every N_ss_update episodes) and its "
+        "capacity still grows (recompiles), so PSPO's figures here are below its steady state late in a run. "
+        "Section 4 gives the fit share of whole runs.")
+    add("")
+    add("| env | variant | sps | vs PPO | sps without fits | collect s/epoch | update s/epoch | collect steps/s | "
+        "(without fits) | collect / limit | compile s total (measured) | fits, blocked (measured) | process s |")
+    add("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for env, r in ctx["envs"].items():
+        ppo = r["runs"].get("ppo", {}).get("sps")
+        for key, label, _ in r["variants"]:
+            v = r["runs"][key]
+            if "error" in v:
+                add(f"| {env} | {label} | failed: {v['error']} | | | | | | | | | | {v['process_seconds']:.0f} |")
+                continue
+            ratio = v["sps"] / ppo if ppo and v["sps"] else None
+            share = v["collect_sps"] / r["limit"]["sps"] if r["limit"]["sps"] and v["collect_sps"] else None
+            add(f"| {env} | {label} | {fmt(v['sps'])} | {fmt(ratio, '.2f')} | {fmt(v['sps_no_fit'])} | "
+                f"{fmt(v['collect_s'], '.2f')} | "
+                f"{fmt(v['update_s'], '.2f')} | {fmt(v['collect_sps'])} | {fmt(v['collect_sps_no_fit'])} | "
+                f"{fmt(share, '.0%')} | {v['compile_total_s']:.1f} ({v['compile_measured_s']:.1f}) | "
+                f"{v['fits']}, {v['blocked_measured']} | {v['process_seconds']:.0f} |")
+    add("")
+    add("Commands (each with `--output-dir` a temporary directory, or one under --keep-runs):")
+    add("")
+    for env, r in ctx["envs"].items():
+        for key, label, _ in r["variants"]:
+            add(f"- {env}, {label}: `{r['runs'][key]['command']}`")
+    add("")
+
+    add("## 3. Shield query: compiled predictor vs sklearn predict_proba, same fitted forest")
+    add("")
+    add("One standalone jitted call (its dispatch included; in the scripts the query is fused into the "
+        "step's jitted call) against `forest.predict_proba` (n_jobs as AdaptiveShield's default), "
+        "median microseconds per call.")
+    add("")
+    add("| env | batch | rows | compiled (us) | predict_proba (us) | speed-up | max abs diff |")
+    add("|---|---|---:|---:|---:|---:|---:|")
+    for env, r in ctx["envs"].items():
+        s = r["shield"]
+        if "error" in s:
+            add(f"| {env} | failed: {s['error']} | | | | | |")
+        for q in s["queries"]:
+            add(f"| {env} | {q['batch']} | {q['rows']} | {q['jax_us']:.0f} | {q['sk_us']:.0f} | "
+                f"{q['speedup']:.1f}x | {q['err']:.1e} |")
+    add("")
+
+    add("## 4. Shield refit")
+    add("")
+    add("| env | random steps to fill | memory rows (safe + unsafe) | trees | fit s (median of "
+        f"{ctx['fit_repeats']}) | all fits | node / depth capacity |")
+    add("|---|---:|---:|---:|---:|---|---:|")
+    for env, r in ctx["envs"].items():
+        s = r["shield"]
+        if "error" in s:
+            add(f"| {env} | {s['random_steps']} | failed: {s['error']} | | | | |")
+            continue
+        add(f"| {env} | {s['random_steps']} | {s['safe']} + {s['unsafe']} | {s['trees']} | "
+            f"{s['fit_median_s']:.2f} | {', '.join(f'{x:.2f}' for x in s['fit_s'])} | "
+            f"{s['node_capacity']} / {s['depth_capacity']} |")
+    add("")
+    add("Share of a run's wall time spent fitting, sum(shield_fit_seconds) / last wall_time of metrics.csv:")
+    add("")
+    if not ctx["shares"]:
+        add("n/a (pass --run-dir)")
+    else:
+        add("| run | env | epochs (budget) | epsilon | flags | fit s | wall s | share |")
+        add("|---|---|---:|---:|---|---:|---:|---:|")
+        for s in ctx["shares"]:
+            if "error" in s:
+                add(f"| {s['path']} | failed: {s['error']} | | | | | | |")
+                continue
+            note = "" if s["table2"] else f", not a Table 2 run ({s['table2_budget']} epochs x 4000 steps)"
+            add(f"| {s['path']} | {s['env']} | {s['epochs']} ({s['budget']}){note} | {s['epsilon']} | "
+                f"{s['flags']} | {s['fit_s']:.1f} | {s['wall_s']:.1f} | {fmt(s['share'], '.1%')} |")
+    add("")
+
+    add("## Targets (issue 7)")
+    add("")
+    add("| target | measured | verdict |")
+    add("|---|---|---|")
+    for name, measured, ok in targets(ctx):
+        add(f"| {name} | {measured} | {verdict(ok)} |")
+    add("")
+    return "\n".join(L)
+
+
+def targets(ctx: dict) -> list[tuple[str, str, object]]:
+    out = []
+    envs = ctx["envs"]
+    sps = lambda r, k: r["runs"].get(k, {}).get("sps")
+
+    for env, r in envs.items():
+        ppo = sps(r, "ppo")
+        for key in ("pspo", "pspo_eps"):
+            if key not in r["runs"]:
+                continue
+            label = next(lbl for k, lbl, _ in r["variants"] if k == key)
+            p = sps(r, key)
+            ratio = p / ppo if p and ppo else None
+            out.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
+                        f"{fmt(p)} / {fmt(ppo)} = {fmt(ratio, '.0%')}",
+                        None if ratio is None else ratio >= TARGET_PSPO_OVER_PPO))
+    for env, r in envs.items():
+        gym_id = r["gym_id"]
+        if gym_id.startswith("CartPole"):
+            out.append((f"{env}: PPO ablation >= {TARGET_CARTPOLE_PPO_SPS:,} sps", fmt(sps(r, "ppo")),
+                        None if sps(r, "ppo") is None else sps(r, "ppo") >= TARGET_CARTPOLE_PPO_SPS))
+            for key in ("pspo", "pspo_eps"):
+                if key in r["runs"]:
+                    label = next(lbl for k, lbl, _ in r["variants"] if k == key)
+                    p = sps(r, key)
+                    out.append((f"{env}: {label} >= {TARGET_CARTPOLE_PSPO_SPS:,} sps", fmt(p),
+                                None if p is None else p >= TARGET_CARTPOLE_PSPO_SPS))
+        if gym_id.startswith("LunarLanderContinuous"):
+            for key in ("pspo", "pspo_eps"):
+                if key in r["runs"]:
+                    label = next(lbl for k, lbl, _ in r["variants"] if k == key)
+                    p = sps(r, key)
+                    out.append((f"{env}: {label} >= {TARGET_LLC_PSPO_SPS:,} sps", fmt(p),
+                                None if p is None else p >= TARGET_LLC_PSPO_SPS))
+    for env, r in envs.items():
+        if r["gym_id"] not in COLLECT_TARGET_ENVS:
+            continue
+        lim = r["limit"]["sps"]
+        for key in ("pspo", "pspo_eps"):
+            if key not in r["runs"]:
+                continue
+            label = next(lbl for k, lbl, _ in r["variants"] if k == key)
+            c = r["runs"][key].get("collect_sps")
+            share = c / lim if c and lim else None
+            out.append((f"{env}: {label} collection >= {TARGET_COLLECT_OVER_LIMIT:.0%} of the random-action limit",
+                        f"{fmt(c)} / {fmt(lim)} = {fmt(share, '.0%')}",
+                        None if share is None else share >= TARGET_COLLECT_OVER_LIMIT))
+    shares = [s for s in ctx["shares"] if "error" not in s and s.get("share") is not None]
+    if not shares:
+        out.append((f"shield fitting <= {TARGET_FIT_SHARE:.0%} of a Table 2 run's wall time",
+                    "n/a (pass --run-dir)", None))
+    for s in shares:
+        partial_note = "" if s["table2"] else f"; NOT a Table 2 run: {s['epochs']} epochs, budget {s['table2_budget']}"
+        out.append((f"{s['env']}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the run's wall time",
+                    f"{s['share']:.1%} ({os.path.basename(s['path'])}{partial_note})", s["share"] <= TARGET_FIT_SHARE))
+    for env, r in envs.items():
+        for q in r["shield"]["queries"]:
+            out.append((f"{env}: compiled query >= {TARGET_QUERY_SPEEDUP:.0f}x faster than predict_proba, {q['batch']}",
+                        f"{q['speedup']:.1f}x", q["speedup"] >= TARGET_QUERY_SPEEDUP))
+    return out
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--envs", nargs="+", default=list(PAPER_ENVS), metavar="ENV",
+                        help=f"environments (paper ids or gymnasium successors): {' '.join(PAPER_ENVS)}")
+    parser.add_argument("--measured-epochs", type=int, default=4,
+                        help=f"measured epochs per training run, after {WARMUP_EPOCHS} warm-up epoch")
+    parser.add_argument("--out", default=os.path.join("benchmarks", "SPEED.md"), help="markdown file to write")
+    parser.add_argument("--run-dir", action="append", default=[], metavar="DIR",
+                        help="a PSPO run directory (or a folder above run directories) for the fit share; repeatable")
+    parser.add_argument("--quick", action="store_true", help="smoke test: 1 measured epoch, fewer repeats")
+    parser.add_argument("--limit-steps", type=int, default=8000, help="env steps per timed random-action repeat")
+    parser.add_argument("--limit-repeats", type=int, default=5, help="timed random-action repeats")
+    parser.add_argument("--fit-repeats", type=int, default=3, help="timed refits at the memory cap")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds allowed per training subprocess")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random actions and the shield")
+    parser.add_argument("--keep-runs", metavar="DIR", default=None,
+                        help="keep the training runs' directories under DIR (default: temporary, removed)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.measured_epochs, args.limit_repeats, args.fit_repeats = 1, 3, 3
+    if args.measured_epochs < 1:
+        parser.error("--measured-epochs must be >= 1")
+    env_specs = []
+    for env in args.envs:
+        try:
+            env_specs.append((env, resolve_env(env, verbose=False)))
+        except ValueError as e:
+            parser.error(str(e))
+
+    t_start = time.perf_counter()
+    ctx = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+           "command": shlex.join([os.path.relpath(sys.executable, os.getcwd())
+                                  if sys.executable.startswith(os.getcwd()) else sys.executable, *sys.argv]),
+           "platform": f"{platform.platform()}, {platform.processor() or platform.machine()}",
+           "cpus": os.cpu_count(), "backend": jax.default_backend(),
+           "load_before": ", ".join(f"{x:.2f}" for x in os.getloadavg()),
+           "versions": package_versions(), "measured": args.measured_epochs, "fit_repeats": args.fit_repeats,
+           "defaults": {}, "envs": {}}
+    reps, sk_reps = (100, 10) if args.quick else (300, 30)
+
+    for env, spec in env_specs:
+        script = script_for(spec)
+        defaults = script_defaults(script)
+        ctx["defaults"][script] = defaults
+        r = {"gym_id": spec.gym_id, "num_envs": defaults.num_envs, "variants": variants(spec), "runs": {}}
+        log(f"{env}: random-action limit ({defaults.num_envs} envs)")
+        r["limit"] = random_limit(spec.gym_id, defaults.num_envs, args.limit_steps, args.limit_repeats, args.seed)
+        log(f"{env}: {fmt(r['limit']['sps'])} env steps/s")
+        for key, label, flags in r["variants"]:
+            log(f"{env}: {label}")
+            v = run_script(script, env, flags, WARMUP_EPOCHS + args.measured_epochs, args.measured_epochs,
+                           args.timeout, args.keep_runs)
+            r["runs"][key] = v
+            log(f"{env}: {label}: " + (v["error"] if "error" in v else f"{fmt(v['sps'])} sps") +
+                f" ({v['process_seconds']:.0f} s)")
+        log(f"{env}: shield query and refit")
+        r["shield"] = bench_shield(spec, defaults, args.seed, args.fit_repeats, reps, sk_reps)
+        ctx["envs"][env] = r
+
+    ctx["shares"] = [s for d in args.run_dir for s in fit_share(d)]
+    ctx["load_after"] = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    ctx["total_s"] = time.perf_counter() - t_start
+    report = build_report(ctx)
+    print(report)
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    os.makedirs(out_dir, exist_ok=True)
+    with open(args.out, "w") as f:
+        f.write(report)
+    log(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
