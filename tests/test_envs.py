@@ -370,3 +370,35 @@ def test_unknown_id(bad):
         make_env(bad)
     with pytest.raises(UnknownEnvError):
         make_vector_env(bad, 2)
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "InvertedPendulum-v5", "LunarLander-v3", "LunarLanderContinuous-v3"])
+def test_safe_vector_env_matches_gymnasium_sync_vector_env(env_id):
+    """shield.SafeVectorEnv drops SyncVectorEnv's generic info merging only: the same seeds and
+    actions give the same observations, rewards, terminations, truncations, final observations
+    and unsafe flags, step by step, through many autoresets."""
+    import gymnasium as gym
+
+    from shield import make_env, make_vector_env, step_outcome
+
+    n = 4
+    ours = make_vector_env(env_id, n, verbose=False)
+    ref = gym.vector.SyncVectorEnv([lambda: make_env(env_id, verbose=False) for _ in range(n)],
+                                   autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    obs_a, _ = ours.reset(seed=5)
+    obs_b, _ = ref.reset(seed=5)
+    assert np.array_equal(obs_a, obs_b)
+    ours.action_space.seed(0)
+    finished = 0
+    for _ in range(600):
+        action = ours.action_space.sample()
+        a, b = ours.step(action), ref.step(action)
+        for x, y in zip(a[:4], b[:4]):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+        unsafe_a, final_a = step_outcome(a[4], n)
+        unsafe_b, final_b = step_outcome(b[4], n)
+        assert np.array_equal(unsafe_a, unsafe_b) and np.array_equal(final_a, final_b)
+        for i in np.flatnonzero(final_a):
+            assert np.array_equal(a[4]["final_obs"][i], b[4]["final_obs"][i])
+        finished += int(final_a.sum())
+    assert finished > 0  # the comparison went through autoresets
