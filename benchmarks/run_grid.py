@@ -567,10 +567,11 @@ class Runner:
         return 1 if self.failed else 0
 
 
-def log_invocation(root: str, jobs, argv) -> None:
+def log_invocation(root: str, jobs, argv, script: str = __file__) -> None:
+    """Append this invocation and the runs it planned to `<root>/grid_commands.jsonl` (for the report)."""
     os.makedirs(root, exist_ok=True)
     entry = {"time": datetime.datetime.now().isoformat(timespec="seconds"),
-             "command": shlex.join(["python", os.path.relpath(os.path.abspath(__file__), REPO), *argv]),
+             "command": shlex.join(["python", os.path.relpath(os.path.abspath(script), REPO), *argv]),
              "cwd": os.getcwd(),
              "runs": [[j.env, j.cell, j.seed, j.epochs] for j in jobs]}
     with open(os.path.join(root, COMMANDS_LOG), "a") as f:

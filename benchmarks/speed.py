@@ -185,8 +185,9 @@ def run_script(script: str, env_arg: str, flags: tuple[str, ...], epochs: int, m
         "epochs": len(rows), "measured": len(meas), "steps_per_epoch": steps_per_epoch,
         "sps": median(num(r, "sps") for r in meas),
         # The same with the refits taken out too: the per-step cost alone (sps already excludes compile).
-        "sps_no_fit": median(steps_per_epoch / (steps_per_epoch / num(r, "sps") - (num(r, "shield_fit_seconds") or 0.0))
-                             for r in meas if num(r, "sps")),
+        "sps_no_fit": median(steps_per_epoch / t for t in (
+            steps_per_epoch / num(r, "sps") - (num(r, "shield_fit_seconds") or 0.0) for r in meas if num(r, "sps"))
+            if t > 0),
         "collect_s": median(collect),
         "update_s": median(num(r, "update_seconds") for r in meas),
         "collect_sps": median(steps_per_epoch / c for c in collect if c),

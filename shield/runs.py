@@ -164,6 +164,23 @@ def parse(args_class, script: str, validate, argv=None):
     return args, validate(args), checkpoint
 
 
+def enable_compile_cache() -> None:
+    """JAX's persistent compilation cache: the second run of a script (another seed, a resume, a
+    grid) loads its jitted functions from disk instead of compiling them again (~10 s saved on
+    CartPole). The directory is $PSPO_JAX_CACHE, default ~/.cache/pspo-jax; PSPO_JAX_CACHE=0 turns it off."""
+    import jax
+
+    where = os.environ.get("PSPO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "pspo-jax"))
+    if where == "0":
+        return
+    try:
+        os.makedirs(where, exist_ok=True)
+    except OSError:
+        return  # an unwritable home: compile as usual
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def cli_main(args_class, script: str, validate, main) -> None:
     """The scripts' entry point. Everything a user can cause or meet ends in one line on stderr
     and a non-zero exit, never a traceback: bad input (2), a non-finite loss (3), an interruption
@@ -175,6 +192,7 @@ def cli_main(args_class, script: str, validate, main) -> None:
     if checkpoint is not None and checkpoint["epoch"] >= args.epochs:
         print(f"{args.resume}: already finished ({checkpoint['epoch']} of {args.epochs} epochs)", file=sys.stderr)
         sys.exit(0)
+    enable_compile_cache()
     try:
         main(args, spec, checkpoint)
     except StopRequested as e:
