@@ -417,6 +417,13 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     bar = progress(args.epochs, args.quiet, f"PSPO {spec.gym_id}")
     bar.update(first_epoch - 1)
 
+    def record_steps(start, stop):
+        """L20 / L24: every executed (s, a) of EB steps [start, stop) with its label, into the shield
+        memory. Recorded in batches (before each fit and at the end of the epoch), which leaves the
+        memory exactly as step-by-step recording would, at a fraction of the per-step cost."""
+        if args.shield and stop > start:
+            shield.record(eb_obs[start:stop].reshape(-1, obs_dim), eb_actions[start:stop].reshape(-1), eb_failed[start:stop].reshape(-1))
+
     for epoch in range(first_epoch, args.epochs + 1):  # L1; EB and UB (L2-3) are the buffers above, overwritten
         epoch_start, compile_before = time.perf_counter(), compile_seconds()
         good_counters = {"global_step": global_step, "cumulative_episodes": cum_episodes,
@@ -436,6 +443,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         ep_returns, ep_lengths, n_failures, n_fallbacks, fit_seconds = [], [], 0, 0, 0.0
 
         # -- Data collection phase (L4-28) ----------------------------------------------------
+        recorded = 0  # EB steps [0, recorded) are in the shield memory
         for t in range(T):
             action, logp, value, cands, blocked, fallback, key = select_action(
                 actor_state.params, critic_state.params, shield.arrays, obs, key, epsilon)
@@ -452,8 +460,6 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                 eb_next_values[t] = np.where(truncated, np.asarray(value_jit(critic_state.params, final)), 0.0)
             else:
                 eb_next_values[t] = 0.0
-            if args.shield:  # L20 / L24: every executed (s, a) with its label
-                shield.record(obs, action, unsafe)
             ep_return += reward
             ep_length += 1
             for i in np.flatnonzero(done):
@@ -464,12 +470,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             episodes_since_fit += int(done.sum())
             obs = next_obs
             if args.shield and episodes_since_fit >= args.n_ss_update:  # L26-27
+                record_steps(recorded, t + 1)
+                recorded = t + 1
                 # Refit only if a failure arrived since the last fit; otherwise the forest would relearn
                 # the same unsafe set from a resampled safe reservoir. With epsilon = 1 the forest is never
                 # consulted, so it is fitted once, at the end (both documented deviations, for speed).
                 if shield.has_new_unsafe and query_shield:
                     fit_seconds += shield.fit()["seconds"]
                 episodes_since_fit = 0
+        record_steps(recorded, T)
         global_step += N
         collect_end = time.perf_counter()
 
