@@ -37,8 +37,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from run_grid import (COMMANDS_LOG, PAPER_ENVS, REPO, REQUEST, algo_of_cell, is_locked,  # noqa: E402
-                      read_request, run_status)
+from run_grid import COMMANDS_LOG, PAPER_ENVS, REPO, algo_of_cell, is_locked, read_request, run_status  # noqa: E402
 
 # Table 2 of the paper (../shared/paper/pspo-paper.txt, "Table 2: ... number of safety infractions
 # vs. the total number of episodes ... for fixed number of training epochs"): failed / total
@@ -330,7 +329,8 @@ def build(root: str, out: str, command: str) -> str:
     w("Failed episodes (ended by a Table 1 violation) / all finished episodes, summed over training: the "
       "last row's `cumulative_failures` / `cumulative_episodes`. The paper reports one number per cell "
       "(its seeds are not stated).\n")
-    w("| environment | algorithm | n | budget (epochs × steps) | failed | total | failed / total | paper failed / total |")
+    w("| environment | algorithm | n | budget (epochs × steps) | failed | total | failed / total "
+      "| paper failed / total |")
     w("|---|---|---|---|---|---|---|---|")
     budget_notes = set()
     for env in env_order(set(envs) | set(PAPER_ENVS)):
@@ -352,7 +352,8 @@ def build(root: str, out: str, command: str) -> str:
               f"{fmt(*s['episodes'][:2])} | {pct(s['failure_fraction'][0])} | {paper_txt} |")
     w("")
     if budget_notes:
-        w(f"⚠ the training budget differs from the paper's ({', '.join(f'{e} {PAPER_EPOCHS[e]} × {PAPER_STEPS}' for e in env_order(budget_notes))}): "
+        paper_budgets = ", ".join(f"{e} {PAPER_EPOCHS[e]} × {PAPER_STEPS}" for e in env_order(budget_notes))
+        w(f"⚠ the training budget differs from the paper's ({paper_budgets}): "
           "those rows are not comparable with the paper's numbers.\n")
 
     # PSPO vs PPO
@@ -368,7 +369,8 @@ def build(root: str, out: str, command: str) -> str:
         n = (stats[(env, "pspo")]["failures"][2], stats[(env, "ppo")]["failures"][2])
         verdict_rows.append((env, c, n))
     if verdict_rows:
-        w("| environment | n (PSPO, PPO) | failure reduction | paper's margin | failures | final return PSPO / PPO | return | verdict |")
+        w("| environment | n (PSPO, PPO) | failure reduction | paper's margin | failures "
+          "| final return PSPO / PPO | return | verdict |")
         w("|---|---|---|---|---|---|---|---|")
         for env, c, n in verdict_rows:
             fail_txt = ("pass" if c["meets_margin"] else
@@ -501,10 +503,23 @@ def build(root: str, out: str, command: str) -> str:
     times = {}
     for inv in invocations:
         times.setdefault(inv["command"], []).append(inv["time"])
+    sweep = {c: t for c, t in times.items() if "benchmarks/sweep_entry.py" in c}
+
+    def when(ts):
+        return f"{ts[0]}" if len(ts) == 1 else f"run {len(ts)} times, {ts[0]} to {ts[-1]}"
+
     for cmd, ts in times.items():
-        w(f"{cmd}    # " + (f"{ts[0]}" if len(ts) == 1 else f"run {len(ts)} times, {ts[0]} to {ts[-1]}"))
+        if cmd not in sweep or len(sweep) <= 5:
+            w(f"{cmd}    # {when(ts)}")
+    if len(sweep) > 5:
+        w(f"# + {len(sweep)} runs of benchmarks/sweep_entry.py (wandb agents), listed below")
     w(command)
     w("```\n")
+    if len(sweep) > 5:
+        w("<details><summary>The sweep_entry.py invocations</summary>\n\n```")
+        for cmd, ts in sweep.items():
+            w(f"{cmd}    # {when(ts)}")
+        w("```\n</details>\n")
     if done:
         w("<details><summary>The training command of every finished run</summary>\n")
         w("| run | command |")

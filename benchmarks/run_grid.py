@@ -3,7 +3,7 @@
     python benchmarks/run_grid.py --grid table2 --workers 2            # Table 2: pspo, ppo, vpg (+ sac)
     python benchmarks/run_grid.py --grid ablations eps_sweep           # shield_only/aux_only; Fig. 3
     python benchmarks/run_grid.py --algos pspo ppo --envs CartPole-v1 --seeds 1 2 \\
-        --epochs 2 --steps-per-epoch 200 --root /tmp/grid               # a quick check
+        --epochs 2 --steps-per-epoch 320 --root /tmp/grid               # a quick check
     python benchmarks/run_grid.py --algos pspo --envs InvertedPendulum-v2 \\
         --variant "--epsilon 0.5" --variant "--epsilon 0.9"            # one cell per variant
     python benchmarks/run_grid.py --grid table2 --dry-run              # status and command of every run
@@ -23,7 +23,12 @@ different flags or steps per epoch in an existing run directory is refused: use 
 
 Ctrl-C (or SIGTERM) sends each training process one SIGTERM: it finishes its epoch, writes a
 checkpoint and exits; rerun the same command to continue. A second Ctrl-C stops them at once
-(their last checkpoint is intact), a third kills them.
+(their last checkpoint is intact), a third kills them. The training processes run in sessions of
+their own, so closing the terminal does not reach them: run the runner under nohup or tmux.
+
+Exit status: 0 every run finished; 1 some run failed (its log.txt is quoted); 2 bad arguments;
+75 some runs were left to the process holding their lock; 130 interrupted.
+--steps-per-epoch must be a multiple of the scripts' --num-envs (see their --help).
 
 Algorithms: pspo (pspo_discrete.py / pspo_continuous.py by action space), ppo (the same script with
 --no-shield --no-aux: the paper's BASE1), shield_only (--no-aux), aux_only (--no-shield), vpg
@@ -81,6 +86,7 @@ RESERVED = {"env-id", "seed", "output-dir", "resume", "epochs", "steps-per-epoch
 ABBREV = {"epsilon": "eps", "penalty": "pen", "n-ss-update": "nss", "n-max-samp": "nmax", "num-envs": "envs",
           "shield-trees": "trees", "shield-memory": "mem", "shield-max-depth": "depth"}
 
+EXIT_BUSY = 75  # some runs were left to the process holding their lock (EX_TEMPFAIL)
 COMMANDS_LOG = "grid_commands.jsonl"
 REQUEST = "grid.json"
 LOG = "log.txt"
@@ -102,7 +108,8 @@ def env_specs():
     global _SPECS
     if _SPECS is None:
         try:
-            loader = importlib.util.spec_from_file_location("_grid_shield_envs", os.path.join(REPO, "shield", "envs.py"))
+            path = os.path.join(REPO, "shield", "envs.py")
+            loader = importlib.util.spec_from_file_location("_grid_shield_envs", path)
             module = importlib.util.module_from_spec(loader)
             sys.modules[loader.name] = module  # dataclasses resolve annotations through sys.modules
             loader.loader.exec_module(module)
@@ -440,7 +447,7 @@ class Runner:
     def _on_signal(self, signum, frame):
         self.stops += 1
         sig = signal.SIGTERM if self.stops <= 2 else signal.SIGKILL
-        for p in self.running:
+        for p in list(self.running):
             try:
                 os.killpg(p.pid, sig)
             except ProcessLookupError:
@@ -485,6 +492,8 @@ class Runner:
             os.close(fd)
             raise
         self.running[proc] = (job, fd, log)
+        if self.stops:  # a Ctrl-C came while it was being started
+            os.killpg(proc.pid, signal.SIGTERM)
         return what
 
     def _finish(self, proc) -> None:
@@ -564,7 +573,9 @@ class Runner:
             print("interrupted: rerun the same command to continue (finished runs are skipped, "
                   "interrupted ones resume from their checkpoint)", file=sys.stderr)
             return 130
-        return 1 if self.failed else 0
+        if self.failed:
+            return 1
+        return EXIT_BUSY if self.skipped else 0
 
 
 def log_invocation(root: str, jobs, argv, script: str = __file__) -> None:

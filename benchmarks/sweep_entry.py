@@ -1,0 +1,70 @@
+"""One run of the grid, for a wandb sweep agent: maps `--algo` to its script and flags.
+
+    wandb sweep benchmarks/sweep_table2.yaml        # once; prints the sweep id
+    wandb agent ENTITY/PROJECT/SWEEP_ID             # on every machine, from the repository root
+
+The agent calls `python benchmarks/sweep_entry.py --algo=pspo --env_id=CartPole-v1 --seed=1` (its
+`--key=value` form; `--env-id` works too). The run goes where benchmarks/run_grid.py would put it,
+`<root>/<env>/<cell>/seed<k>/`, with the runner's rules: a finished run is skipped, an interrupted
+one resumed, and the training script is given `--track`, so its metrics go to the agent's wandb run.
+`sac` on a discrete env (CartPole, LunarLander) has no script: that grid point logs an empty wandb
+run marked `skipped` and exits 0. Copy the roots of all machines together and run
+benchmarks/report.py on the union.
+
+By hand, the same: `python benchmarks/sweep_entry.py --algo ppo --env-id CartPole-v1 --seed 3 --no-track`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from run_grid import ALGOS, GridError, Runner, env_spec, log_invocation, plan  # noqa: E402
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p.add_argument("--algo", required=True, choices=sorted(ALGOS))
+    p.add_argument("--env-id", "--env_id", dest="env_id", required=True)
+    p.add_argument("--seed", type=int, required=True)
+    p.add_argument("--epsilon", help="a PSPO variant: --epsilon X (cell pspo_epsX)")
+    p.add_argument("--epochs", type=int, help="default: the Table 2 budget of the env")
+    p.add_argument("--steps-per-epoch", "--steps_per_epoch", dest="steps_per_epoch", type=int)
+    p.add_argument("--root", default="results/runs", help="default: results/runs")
+    p.add_argument("--no-track", "--no_track", dest="track", action="store_false", help="do not log to wandb")
+    args = p.parse_args(argv)
+    try:
+        variants = [("--epsilon", args.epsilon)] if args.epsilon is not None else ()
+        jobs = plan(algos=[args.algo], envs=[args.env_id], seeds=[args.seed], variants=variants,
+                    epochs=args.epochs, steps_per_epoch=args.steps_per_epoch)
+        discrete = env_spec(args.env_id).discrete
+    except GridError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not jobs:
+        message = f"skipped: {args.algo} has no {'discrete' if discrete else 'continuous'}-action script"
+        print(message, file=sys.stderr)
+        if args.track and os.environ.get("WANDB_SWEEP_ID"):
+            import wandb  # a finished (empty) run, so the sweep does not wait for this grid point
+
+            run = wandb.init(config=vars(args))
+            run.summary["skipped"] = message
+            run.finish()
+        return 0
+    root = os.path.abspath(args.root)
+    log_invocation(root, jobs, argv, script=__file__)
+    print(f"{jobs[0].env}/{jobs[0].cell}/seed{jobs[0].seed} under {root}", file=sys.stderr)
+    rc = Runner(jobs, root, workers=1, track=args.track, progress=False).run()
+    log = os.path.join(jobs[0].seed_dir(root), "log.txt")
+    print(f"log: {log}; command: {shlex.join(['python', 'benchmarks/sweep_entry.py', *argv])}", file=sys.stderr)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,206 @@
+"""benchmarks/run_grid.py and benchmarks/report.py, their pure parts: cell names and plans, the
+finished / interrupted / fresh classification of hand-made run directories, and the report's
+numbers on two hand-written metrics.csv files against values computed by hand. No training."""
+
+import csv
+import json
+import math
+import os
+import pickle
+import sys
+import types
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+
+import report  # noqa: E402
+import run_grid as rg  # noqa: E402
+
+
+# -- Cells and plans -------------------------------------------------------------------------------
+def test_cell_names():
+    assert rg.cell_name("pspo") == "pspo"
+    assert rg.cell_name("pspo", ("--epsilon", "0.7")) == "pspo_eps0.7"
+    assert rg.cell_name("ppo", ("--epsilon", "1.0", "--penalty", "-20")) == "ppo_eps1.0_pen-20"
+    assert rg.flags_tag(("--no-shield", "--num_envs=4", "--gamma", "0.9")) == "no-shield_envs4_gamma0.9"
+    assert rg.flags_tag(("--exp-name", "a/b c")) == "exp-namea-b-c"  # nothing that makes a path
+    assert rg.algo_of_cell("shield_only_eps0.5") == "shield_only"
+    assert rg.algo_of_cell("pspo_eps0.9") == "pspo" and rg.algo_of_cell("aux_only") == "aux_only"
+    assert rg.algo_of_cell("nonsense") is None
+    with pytest.raises(rg.GridError):
+        rg.flags_tag(("0.7",))
+
+
+def test_named_grids_and_commands(tmp_path):
+    jobs = rg.plan(["table2"], seeds=[1])
+    cells = {(j.env, j.cell) for j in jobs}
+    assert len(jobs) == 3 * 4 + 2  # pspo, ppo, vpg everywhere; sac on the two continuous envs
+    assert ("CartPole-v1", "sac") not in cells and ("InvertedPendulum-v2", "sac") in cells
+    assert {j.epochs for j in jobs if j.env.startswith("LunarLander")} == {200}
+    sweep = rg.plan(["eps_sweep"], seeds=[1, 2])
+    assert [j.cell for j in sweep[:5]] == ["pspo_eps0.5", "pspo_eps0.7", "pspo_eps0.8", "pspo_eps0.9", "pspo_eps1.0"]
+    assert [j.seed for j in sweep] == [1] * 5 + [2] * 5  # seed by seed
+    abl = rg.plan(["ablations"], envs=["InvertedPendulum-v5"], seeds=[3], epochs=2, steps_per_epoch=320)
+    assert [(j.env, j.cell, j.epochs) for j in abl] == [("InvertedPendulum-v2", "shield_only", 2),
+                                                        ("InvertedPendulum-v2", "aux_only", 2)]
+    (ppo,) = rg.plan(algos=["ppo"], envs=["LunarLanderContinuous-v2"], seeds=[4], epochs=3)
+    root = str(tmp_path)
+    assert ppo.seed_dir(root) == os.path.join(root, "LunarLanderContinuous-v2", "ppo", "seed4")
+    cmd = ppo.start_command(root, python="py")
+    assert cmd[:2] == ["py", "pspo_continuous.py"] and cmd[-3:] == ["--output-dir", ppo.seed_dir(root), "--quiet"]
+    assert {"--no-shield", "--no-aux"} <= set(cmd) and cmd[cmd.index("--epochs") + 1] == "3"
+    assert ppo.resume_command("/r", python="py") == ["py", "pspo_continuous.py", "--resume", "/r", "--epochs", "3",
+                                                     "--quiet"]
+    (vpg,) = rg.plan(algos=["vpg"], envs=["CartPole-v0"], seeds=[1])
+    assert vpg.script == "baselines/vpg_discrete.py" and vpg.env == "CartPole-v1"
+    assert rg.plan(algos=["sac"], envs=["LunarLander-v2"]) == []
+    with pytest.raises(rg.GridError, match="--seed"):
+        rg.plan(algos=["pspo"], flags=["--seed", "3"])
+    with pytest.raises(rg.GridError):
+        rg.plan(algos=["pspo"], envs=["Pong-v5"])
+
+
+# -- Status of hand-made run directories -----------------------------------------------------------
+def make_run(seed_dir, name="CartPole-v1__x__1__1", logged=(), ckpt_epoch=None, rows=None, request=None):
+    run_dir = os.path.join(seed_dir, name)
+    os.makedirs(run_dir, exist_ok=True)
+    if rows is None:
+        rows = [{"epoch": e, "cumulative_failures": e, "cumulative_episodes": 2 * e, "episodic_return": 1.0}
+                for e in logged]
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({"epochs": max((r["epoch"] for r in rows), default=0), "steps_per_epoch": 4000}, f)
+    with open(os.path.join(run_dir, "metrics.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["epoch"])
+        writer.writeheader()
+        writer.writerows(rows)
+    if ckpt_epoch is not None:
+        with open(os.path.join(run_dir, "checkpoint.pkl"), "wb") as f:
+            pickle.dump({"version": 1, "script": "x", "epoch": ckpt_epoch, "state": {}}, f)
+    if request is not None:
+        with open(os.path.join(seed_dir, "grid.json"), "w") as f:
+            json.dump(request, f)
+    return run_dir
+
+
+def test_status_fresh_interrupted_finished(tmp_path):
+    seed_dir = str(tmp_path / "seed1")
+    assert rg.run_status(seed_dir, 2).state == "fresh"  # nothing there
+    stale = make_run(seed_dir, "a", logged=[1])  # killed before its first checkpoint
+    s = rg.run_status(seed_dir, 2)
+    assert s.state == "fresh" and s.stale == (stale,)
+    run = make_run(seed_dir, "b", logged=[1], ckpt_epoch=1)
+    s = rg.run_status(seed_dir, 2)
+    assert (s.state, s.run_dir, s.epoch, s.logged, s.stale) == ("interrupted", run, 1, 1, (stale,))
+    make_run(seed_dir, "b", logged=[1, 2], ckpt_epoch=1)  # epoch 2 logged, killed before its checkpoint
+    assert rg.run_status(seed_dir, 2).state == "interrupted"
+    make_run(seed_dir, "b", logged=[1, 2], ckpt_epoch=2)
+    assert rg.run_status(seed_dir, 2).state == "finished"
+    assert rg.run_status(seed_dir, 3).state == "interrupted"  # a longer budget extends it
+    make_run(seed_dir, "c", logged=[1], ckpt_epoch=1)
+    assert rg.run_status(seed_dir, 2).state == "ambiguous"
+
+
+def test_checkpoint_epoch_without_importing_its_classes(tmp_path):
+    """The epoch is read even when the checkpoint's classes cannot be imported (a stub stands in)."""
+    module = types.ModuleType("gone_module_for_test")
+    Thing = type("Thing", (), {"__module__": "gone_module_for_test"})
+    module.Thing = Thing
+    sys.modules["gone_module_for_test"] = module
+    try:
+        data = pickle.dumps({"version": 1, "epoch": 7, "state": {"shield": Thing(), "arr": np.zeros(3)}})
+    finally:
+        del sys.modules["gone_module_for_test"]
+    path = tmp_path / "checkpoint.pkl"
+    path.write_bytes(data)
+    assert rg.checkpoint_epoch(str(path)) == 7
+    path.write_bytes(b"not a pickle")
+    assert rg.checkpoint_epoch(str(path)) is None
+
+
+def test_conflict_lock_and_start_without_spawning(tmp_path):
+    root = str(tmp_path)
+    (job,) = rg.plan(algos=["pspo"], envs=["CartPole-v1"], seeds=[1], epochs=2, steps_per_epoch=320)
+    seed_dir = job.seed_dir(root)
+    make_run(seed_dir, logged=[1, 2], ckpt_epoch=2, request=job.request())
+    assert rg.classify(job, root) == (rg.run_status(seed_dir, 2), None)
+    other = rg.plan(algos=["pspo"], envs=["CartPole-v1"], seeds=[1], epochs=2)[0]  # default steps per epoch
+    assert "steps_per_epoch=320" in rg.classify(other, root)[1]
+    runner = rg.Runner([job], root, echo=lambda *a: None)
+    assert runner._start(job) == "finished" and not runner.running
+    fd = rg.try_lock(seed_dir)  # as a training process left over from a killed runner would hold it
+    try:
+        assert rg.is_locked(seed_dir) and runner._start(job) == "busy"
+    finally:
+        os.close(fd)
+    assert not rg.is_locked(seed_dir)
+
+
+# -- The report's numbers --------------------------------------------------------------------------
+def rows_for(returns, cum_fail, cum_ep, evals):
+    """12 epochs; returns[i] None = no finished episode that epoch; evals: {epoch: (return, failure rate)}."""
+    return [{"epoch": e, "cumulative_failures": cum_fail[e - 1], "cumulative_episodes": cum_ep[e - 1],
+             "episodic_return": "" if returns[e - 1] is None else returns[e - 1],
+             "eval_return": evals.get(e, ("", ""))[0], "eval_failure_rate": evals.get(e, ("", ""))[1]}
+            for e in range(1, 13)]
+
+
+SEED1 = rows_for([float(e) for e in range(1, 12)] + [None], list(range(1, 12)) + [30], [5 * e for e in range(1, 13)],
+                 {5: (10.0, 0.8), 10: (20.0, 0.5)})
+SEED2 = rows_for([2.0 * e for e in range(1, 13)], [4 * e for e in range(1, 13)][:-1] + [50], list(range(1, 12)) + [70],
+                 {12: (40.0, 0.3)})
+
+
+def test_run_summary_and_aggregate_by_hand(tmp_path):
+    s1 = report.run_summary(report.read_metrics(make_run(str(tmp_path / "s1"), rows=SEED1) + "/metrics.csv"))
+    s2 = report.run_summary(report.read_metrics(make_run(str(tmp_path / "s2"), rows=SEED2) + "/metrics.csv"))
+    # seed 1: last 10 epochs are 3..12, epoch 12 has no episode: mean(3..11) = 7; evaluation: the last non-empty
+    assert s1 == {"failures": 30, "episodes": 60, "failure_fraction": 0.5, "final_return": 7.0, "eval_return": 20.0,
+                  "eval_failure_rate": 0.5}
+    # seed 2: mean(6, 8, ..., 24) = 15
+    assert s2 == pytest.approx({"failures": 50, "episodes": 70, "failure_fraction": 50 / 70, "final_return": 15.0,
+                                "eval_return": 40.0, "eval_failure_rate": 0.3})
+    agg = report.aggregate([s1, s2])
+    assert agg["failures"] == pytest.approx((40.0, math.sqrt(200), 2))  # sample std: sqrt((10^2 + 10^2) / 1)
+    assert agg["final_return"] == pytest.approx((11.0, math.sqrt(32), 2))
+    assert agg["eval_failure_rate"] == pytest.approx((0.4, math.sqrt(0.02), 2))
+    assert report.mean_std([3.0])[:1] == (3.0,) and math.isnan(report.mean_std([3.0])[1])
+    both = [report.read_metrics(str(tmp_path / s / "CartPole-v1__x__1__1" / "metrics.csv")) for s in ("s1", "s2")]
+    x, mean, lo, hi = report.curve_band(both, "cumulative_failures")
+    assert list(x) == list(range(1, 13))
+    assert (mean[0], lo[0], hi[0]) == (2.5, 1.0, 4.0) and (mean[-1], lo[-1], hi[-1]) == (40.0, 30.0, 50.0)
+
+    ppo = {"failures": (80.0, 0, 2), "final_return": (11.5, 0, 2)}
+    c = report.pspo_vs_ppo(agg, ppo, "CartPole-v1")
+    assert c["reduction"] == pytest.approx(0.5) and c["margin"] == pytest.approx(1 - 715 / 813)
+    assert c["meets_margin"] and c["return_ok"]  # 11 >= 11.5 - 0.575
+    c = report.pspo_vs_ppo(agg, {"failures": (42.0, 0, 2), "final_return": (12.0, 0, 2)}, "CartPole-v1")
+    assert c["fewer_failures"] and not c["meets_margin"] and not c["return_ok"]  # 4.8% < 12.1%; 11 < 11.4
+
+
+def test_report_end_to_end_on_hand_made_root(tmp_path):
+    root = str(tmp_path / "runs")
+    jobs = {(j.cell, j.seed): j for j in rg.plan(algos=["pspo", "ppo"], envs=["CartPole-v1"], seeds=[1, 2, 3],
+                                                 epochs=12)}
+    for seed, rows in ((1, SEED1), (2, SEED2)):
+        job = jobs[("pspo", seed)]
+        make_run(job.seed_dir(root), rows=rows, ckpt_epoch=12, request=job.request())
+    job = jobs[("pspo", 3)]
+    make_run(job.seed_dir(root), rows=SEED1[:5], ckpt_epoch=5, request=job.request())  # interrupted
+    job = jobs[("ppo", 1)]
+    ppo_rows = [dict(r, cumulative_failures=8 * r["epoch"]) for r in SEED1]  # 96 failures
+    make_run(job.seed_dir(root), rows=ppo_rows, ckpt_epoch=12, request=job.request())
+    rg.log_invocation(root, list(jobs.values()), ["--algos", "pspo", "ppo", "--seeds", "1", "2", "3"])
+    out = str(tmp_path / "results" / "README.md")
+    text = report.build(root, out, "python benchmarks/report.py --root X")
+    assert "| CartPole-v1 | PSPO | 2 | 12 × 4000 ⚠ | 40.0 ± 14.1 | 65.0 ± 7.1 |" in text
+    assert "813 / 1510 (53.8%)" in text  # the paper beside ours
+    assert "| CartPole-v1 | 2, 1 | 58.3% | 12.1% | pass |" in text  # 1 - 40 / 96
+    assert "| CartPole-v1 | `pspo` | 3 | interrupted (checkpoint at epoch 5 of 12) |" in text
+    assert "| CartPole-v1 | `ppo` | 2 | not started |" in text
+    assert "python benchmarks/run_grid.py --algos pspo ppo --seeds 1 2 3" in text
+    assert "python benchmarks/report.py --root X" in text
+    for name in ("fig4_cumulative_failures.png", "fig5_average_return.png"):
+        assert os.path.getsize(tmp_path / "results" / name) > 1000
