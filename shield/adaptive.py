@@ -54,7 +54,9 @@ class AdaptiveShield:
         self.n_fits = 0
         self.unsafe_at_fit = 0  # unsafe samples in the memory at the last fit
         self.forest: RandomForestClassifier | None = None
-        self.arrays: ForestArrays = export_forest(None, self.label_columns, n_estimators)
+        # Start the padded node capacity at 1024 per tree: the first refits then fit without
+        # growing it, which would recompile the scripts' jitted action selection each time.
+        self.arrays: ForestArrays = export_forest(None, self.label_columns, n_estimators, node_capacity=1024)
         self._predict = jax.jit(partial(forest_predict, n_trees=n_estimators))
 
     # -- memory ---------------------------------------------------------------------------------

@@ -196,7 +196,7 @@ def test_refits_keep_capacity_non_decreasing():
     assert caps[2] == caps[1]  # the depth-3 forest fits in the old arrays unchanged
     # ... and a fresh export of the last shallow forest would have been smaller.
     shallow = _fitted(seed=0, n_estimators=6, max_depth=2)
-    fresh = capacities(shallow.arrays, 6)
+    fresh = capacities(export_forest(shallow.forest, shallow.label_columns, 6), 6)
     assert fresh[0] < caps[1][0] and fresh[1] < caps[1][1]
     assert shield.n_fits == 5
 
