@@ -645,7 +645,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         f.write(serialization.to_bytes(actor_state.params))
     with open(run.path("critic.msgpack"), "wb") as f:
         f.write(serialization.to_bytes(critic_state.params))
-    if args.shield and shield.has_new_unsafe:  # the forest of the final memory, for the saved shield and rules
+    if args.shield and not query_shield and shield.has_new_unsafe:  # epsilon = 1: fitted once, for the saved shield
         shield.fit()
     shield.save(run.path("shield.pkl"))
     with open(run.path("shield_rules.txt"), "w") as f:
