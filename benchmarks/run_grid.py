@@ -360,6 +360,11 @@ def run_status(seed_dir: str, target_epochs: int) -> Status:
     with_ckpt = [d for d in children if os.path.isfile(os.path.join(d, CHECKPOINT))]
     stale = tuple(d for d in children if d not in with_ckpt)
     if not with_ckpt:
+        # A run committed to git has no checkpoint (results/ keeps only metrics.csv and config.json):
+        # every epoch logged means finished, so another checkout does not train it again.
+        for d in children:
+            if metrics_epochs(os.path.join(d, "metrics.csv")).issuperset(range(1, target_epochs + 1)):
+                return Status("finished", d, target_epochs, target_epochs)
         return Status("fresh", stale=stale)
     if len(with_ckpt) > 1:
         return Status("ambiguous", run_dir=with_ckpt[0], stale=stale)
