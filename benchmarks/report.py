@@ -423,9 +423,12 @@ def build(root: str, out: str, command: str) -> str:
 
     t2_panels = [(env, lines_for(env, TABLE2_ALGOS)) for env in envs]
     t2_panels = [(e, l) for e, l in t2_panels if l]
+    # As in the paper's Fig. 4, VPG is left out: its counts (Table 2) would flatten every other line.
+    fig4_panels = [(env, lines_for(env, [a for a in TABLE2_ALGOS if a != "vpg"])) for env in envs]
+    fig4_panels = [(e, l) for e, l in fig4_panels if l]
     if t2_panels:
-        figure_per_env(os.path.join(out_dir, "fig4_cumulative_failures.png"), t2_panels, "cumulative_failures",
-                       "cumulative failed episodes", "Fig. 4: cumulative safety violations")
+        figure_per_env(os.path.join(out_dir, "fig4_cumulative_failures.png"), fig4_panels, "cumulative_failures",
+                       "cumulative failed episodes", "Fig. 4: cumulative safety violations (VPG left out, as in the paper)")
         figure_per_env(os.path.join(out_dir, "fig5_average_return.png"), t2_panels, "episodic_return",
                        "average episodic return", "Fig. 5: average episodic return")
         figures += [("Cumulative failed episodes vs epoch (paper Fig. 4)", "fig4_cumulative_failures.png"),
