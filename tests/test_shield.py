@@ -410,3 +410,18 @@ def test_allowed_is_p_at_most_epsilon():
     np.testing.assert_array_equal(shield.allowed(obs, actions), ref == 0)
     shield.epsilon = 1.0
     assert shield.allowed(obs, actions).all()  # epsilon = 1 never blocks (GUIDE 1.1)
+
+
+def test_memory_with_unsafe_samples_only():
+    """One class only, the other way round: a forest that never saw a safe sample predicts
+    P(unsafe) = 1 for the labels it saw and 0 for the others (discrete), 1 everywhere (continuous)."""
+    rng = np.random.default_rng(7)
+    obs = rng.random((20, 3))
+    discrete = AdaptiveShield(3, n_actions=2, n_estimators=5, seed=0, n_jobs=1)
+    discrete.record(obs, np.ones(20, int), np.ones(20, bool))
+    assert discrete.fit()["fitted"] and list(discrete.forest.classes_) == [2]
+    np.testing.assert_array_equal(discrete.unsafe_prob(obs[:3], [0, 1, 1]), [0.0, 1.0, 1.0])
+    continuous = AdaptiveShield(3, action_dim=1, n_estimators=5, seed=0, n_jobs=1)
+    continuous.record(obs, np.zeros((20, 1)), np.ones(20, bool))
+    continuous.fit()
+    np.testing.assert_array_equal(continuous.unsafe_prob(obs[:2], np.zeros((2, 1))), [1.0, 1.0])
