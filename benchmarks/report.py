@@ -395,6 +395,36 @@ def build(root: str, out: str, command: str) -> str:
     else:
         w("No environment has finished PSPO and PPO runs yet.\n")
 
+    # Shield statistics: the evidence behind PSPO's numbers
+    shield_cells = [(env, c) for env in envs for c in cell_order({c for e, c in cells if e == env})
+                    if (env, c) in cells and algo_of_cell(c) in ("pspo", "shield_only", "aux_only")]
+    if shield_cells:
+        w("## Shield statistics (PSPO and its ablations)\n")
+        w("Per run, summed over training (mean over seeds): candidates the shield blocked, steps where it "
+          "blocked every candidate (fallback), unsafe-buffer rows the aux phase trained on, forest fits; at the "
+          "end: unsafe samples in the shield memory; and the share of all failures that happened in the "
+          "first 10% of the epochs (failures the shield could not yet know about).\n")
+        w("| environment | cell | n | blocked candidates | fallbacks | unsafe-buffer rows | fits | unsafe samples "
+          "| failures in the first 10% of epochs |")
+        w("|---|---|---|---|---|---|---|---|---|")
+        for env, c in shield_cells:
+            ms = [r.metrics for r in cells[(env, c)]]
+
+            def total(col):
+                return fmt(*mean_std([np.nansum(m[col]) for m in ms if col in m])[:2], digits=0)
+
+            def last(col):
+                return fmt(*mean_std([_last_finite(m[col]) for m in ms if col in m])[:2], digits=0)
+
+            early = []
+            for m in ms:
+                k = max(1, len(m["failures"]) // 10)
+                early.append(np.nansum(m["failures"][:k]) / max(np.nansum(m["failures"]), 1.0))
+            w(f"| {env} | `{c}` | {len(ms)} | {total('blocked_candidates')} | {total('fallbacks')} "
+              f"| {total('unsafe_buffer_size')} | {last('shield_fits')} | {last('shield_unsafe_samples')} "
+              f"| {pct(float(np.mean(early)))} |")
+        w("")
+
     # All cells
     w("## Every cell: final return and shield-free evaluation\n")
     w(f"Final return: mean `episodic_return` over the last {LAST_EPOCHS} epochs of each run (the return the agent "
