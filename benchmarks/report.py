@@ -411,15 +411,18 @@ def build(root: str, out: str, command: str) -> str:
             ms = [r.metrics for r in cells[(env, c)]]
 
             def total(col):
-                return fmt(*mean_std([np.nansum(m[col]) for m in ms if col in m])[:2], digits=0)
+                return fmt(*mean_std([np.nansum(m[col]) for m in ms if col in m])[:2], digits=0) if any(
+                    col in m for m in ms) else "-"
 
             def last(col):
-                return fmt(*mean_std([_last_finite(m[col]) for m in ms if col in m])[:2], digits=0)
+                return fmt(*mean_std([_last_finite(m[col]) for m in ms if col in m])[:2], digits=0) if any(
+                    col in m for m in ms) else "-"
 
             early = []
             for m in ms:
-                k = max(1, len(m["failures"]) // 10)
-                early.append(np.nansum(m["failures"][:k]) / max(np.nansum(m["failures"]), 1.0))
+                f = m.get("failures", np.array([]))
+                k = max(1, len(f) // 10)
+                early.append(np.nansum(f[:k]) / max(np.nansum(f), 1.0))
             w(f"| {env} | `{c}` | {len(ms)} | {total('blocked_candidates')} | {total('fallbacks')} "
               f"| {total('unsafe_buffer_size')} | {last('shield_fits')} | {last('shield_unsafe_samples')} "
               f"| {pct(float(np.mean(early)))} |")

@@ -204,3 +204,31 @@ def test_report_end_to_end_on_hand_made_root(tmp_path):
     assert "python benchmarks/report.py --root X" in text
     for name in ("fig4_cumulative_failures.png", "fig5_average_return.png"):
         assert os.path.getsize(tmp_path / "results" / name) > 1000
+
+
+def test_committed_run_without_checkpoint_counts_as_finished(tmp_path):
+    # results/ commits only metrics.csv and config.json: a complete run must not be trained again.
+    seed_dir = str(tmp_path / "seed1")
+    make_run(seed_dir, "b", logged=[1, 2])
+    assert rg.run_status(seed_dir, 2).state == "finished"
+    assert rg.run_status(seed_dir, 3).state == "fresh"  # incomplete without a checkpoint: start again
+
+
+def test_report_shield_statistics_by_hand(tmp_path):
+    root = str(tmp_path / "runs")
+    jobs = {j.seed: j for j in rg.plan(algos=["pspo"], envs=["InvertedPendulum-v2"], seeds=[1, 2], epochs=10)}
+    failures = {1: [6, 2, 1, 1, 0, 0, 0, 0, 0, 0], 2: [3, 3, 2, 0, 0, 0, 0, 0, 0, 0]}
+    for seed, job in jobs.items():
+        rows, cum = [], 0
+        for e in range(1, 11):
+            cum += failures[seed][e - 1]
+            rows.append({"epoch": e, "failures": failures[seed][e - 1], "cumulative_failures": cum,
+                         "cumulative_episodes": 3 * e, "episodic_return": 1.0, "blocked_candidates": seed * e,
+                         "fallbacks": 1 if e == 1 else 0, "unsafe_buffer_size": 10, "shield_fits": e // 2,
+                         "shield_unsafe_samples": cum})
+        make_run(job.seed_dir(root), name="InvertedPendulum-v5__pspo__%d__1" % seed, rows=rows)
+    text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
+    # blocked: seed 1 sums 1..10 = 55, seed 2 twice that = 110 -> 82.5 ± 38.9 (ddof 1); fallbacks 1;
+    # UB rows 100; fits 5; unsafe samples 10 and 8 -> 9 ± 1.4; first 10% of epochs: 6/10 and 3/8.
+    assert ("| InvertedPendulum-v2 | `pspo` | 2 | 82 ± 39 | 1 ± 0 | 100 ± 0 | 5 ± 0 | 9 ± 1 | "
+            + report.pct((6 / 10 + 3 / 8) / 2) + " |") in text
