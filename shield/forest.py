@@ -16,12 +16,13 @@ import numpy as np
 
 
 class ForestArrays(NamedTuple):
-    """Trees flattened into one node table: node `t * capacity + i` is node i of tree t.
-    Leaves and padding point to themselves, so a fixed number of steps walks every row to a leaf."""
+    """Trees flattened into one node table: node `t * capacity + i` is node i of tree t, in
+    sklearn's depth-first order, so an internal node's left child is the next node.
+    Leaves and padding have a NaN threshold (every comparison false) and `right` pointing to
+    themselves, so a fixed number of steps walks every row to a leaf."""
     feature: jax.Array    # (T * C,) int32 split feature
-    threshold: jax.Array  # (T * C,) float32: go left iff x[feature] <= threshold
-    left: jax.Array       # (T * C,) int32 absolute index of the left child
-    right: jax.Array      # (T * C,) int32 absolute index of the right child
+    threshold: jax.Array  # (T * C,) float32: go left (to node + 1) iff x[feature] <= threshold
+    right: jax.Array      # (T * C,) int32 absolute index of the right child (self at leaves)
     value: jax.Array      # (T * C, n_out) float32 leaf P(unsafe) per output column
     depth: jax.Array      # (depth_capacity,) zeros: its static length is the number of steps
 
@@ -62,8 +63,7 @@ def export_forest(forest, label_columns: list[int], n_trees: int, node_capacity:
     total = n_trees * node_capacity
     base = np.arange(total, dtype=np.int32)
     feature = np.zeros(total, np.int32)
-    threshold = np.zeros(total, np.float32)
-    left = base.copy()
+    threshold = np.full(total, np.nan, np.float32)
     right = base.copy()
     value = np.zeros((total, n_out), np.float32)
     if forest is not None:
@@ -74,32 +74,70 @@ def export_forest(forest, label_columns: list[int], n_trees: int, node_capacity:
             internal = tree.children_left >= 0
             sl = slice(off, off + n)
             feature[sl] = np.where(internal, tree.feature, 0)
-            threshold[sl] = np.where(internal, _threshold_f32(tree.threshold), 0.0)
-            left[sl] = np.where(internal, tree.children_left + off, base[sl])
+            # sklearn stores trees depth-first: the left child of internal node i is i + 1.
+            assert (tree.children_left[internal] == np.flatnonzero(internal) + 1).all(), \
+                "export_forest needs depth-first trees (no max_leaf_nodes)"
+            threshold[sl] = np.where(internal, _threshold_f32(tree.threshold), np.nan)
             right[sl] = np.where(internal, tree.children_right + off, base[sl])
             v = tree.value[:, 0, :].astype(np.float64)
             v = v / np.maximum(v.sum(axis=1, keepdims=True), 1e-300)
             for j, label in enumerate(label_columns):
                 if label in col_of:
                     value[sl, j] = v[:, col_of[label]]
-    return ForestArrays(jnp.asarray(feature), jnp.asarray(threshold), jnp.asarray(left),
-                        jnp.asarray(right), jnp.asarray(value), jnp.zeros(depth_capacity, jnp.int32))
+    return ForestArrays(jnp.asarray(feature), jnp.asarray(threshold), jnp.asarray(right), jnp.asarray(value), jnp.zeros(depth_capacity, jnp.int32))
 
 
 def capacities(arrays: ForestArrays, n_trees: int) -> tuple[int, int]:
     return arrays.feature.shape[0] // n_trees, arrays.depth.shape[0]
 
 
+# The walk, stage by stage. Most rows reach a leaf near depth 10 even in trees 24-40 deep (shields
+# fitted on random-action data: 0.1-1.5% of the row x tree lanes are still inside a tree after 16
+# steps, <0.2% after 20), so in deep forests the lanes still walking after 16 steps are gathered
+# into an eighth-size array, and again every 8 steps. Gathering costs about as much as 5 steps
+# over every lane, so it is done only where at least 16 steps remain after it. When more lanes
+# are still walking than a stage keeps, the remaining steps walk them all: the answer is exact
+# either way, only the cost changes.
+_FIRST_STAGE = 16
+_STAGE_STEPS = 8
+_STAGE_KEEP = 8
+_MIN_REMAINING = 16
+_MIN_LANES = 8
+
+
 def forest_predict(arrays: ForestArrays, x: jax.Array, n_trees: int) -> jax.Array:
     """Mean leaf value over the trees for each row of `x` (R, n_features) -> (R, n_out).
-    Pure and jittable; `n_trees` is static."""
-    x = x.astype(jnp.float32)
+    Pure and jittable; `n_trees` is static. Not for use under vmap (its stages are lax.cond)."""
+    x = jnp.asarray(x, jnp.float32)
+    rows, n_features = x.shape
     capacity = arrays.feature.shape[0] // n_trees
-    node = jnp.broadcast_to(jnp.arange(n_trees, dtype=jnp.int32) * capacity, (x.shape[0], n_trees))
+    depth = arrays.depth.shape[0]
+    x_flat = x.reshape(-1)
+    # One lane per (row, tree): the node it is at, and where its row starts in x_flat.
+    node = jnp.tile(jnp.arange(n_trees, dtype=jnp.int32) * capacity, rows)
+    row_start = jnp.repeat(jnp.arange(rows, dtype=jnp.int32) * n_features, n_trees)
 
-    def descend(_, node):
-        xf = jnp.take_along_axis(x, arrays.feature[node], axis=1)
-        return jnp.where(xf <= arrays.threshold[node], arrays.left[node], arrays.right[node])
+    def walk(node, row_start, steps):
+        def descend(_, node):
+            xf = x_flat[row_start + arrays.feature[node]]
+            return jnp.where(xf <= arrays.threshold[node], node + 1, arrays.right[node])
+        return jax.lax.fori_loop(0, steps, descend, node) if steps > 0 else node
 
-    node = jax.lax.fori_loop(0, arrays.depth.shape[0], descend, node)
+    def staged(node, row_start, done, stop):
+        keep = node.shape[0] // _STAGE_KEEP
+        if depth - stop < _MIN_REMAINING or keep < _MIN_LANES:
+            return walk(node, row_start, depth - done)
+        node = walk(node, row_start, stop - done)
+        walking = arrays.right[node] != node
+
+        def compacted():
+            # The lanes still walking, padded with a finished lane (it stays where it is).
+            lanes = jnp.nonzero(walking, size=keep, fill_value=jnp.argmin(walking))[0]
+            sub = staged(node[lanes], row_start[lanes], stop, stop + _STAGE_STEPS)
+            return node.at[lanes].set(sub)
+
+        return jax.lax.cond(walking.sum() <= keep, compacted,
+                            lambda: walk(node, row_start, depth - stop))
+
+    node = staged(node, row_start, 0, _FIRST_STAGE).reshape(rows, n_trees)
     return arrays.value[node].mean(axis=1)

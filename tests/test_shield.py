@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import re
+from functools import partial
 
+import jax
 import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestClassifier
@@ -174,6 +176,31 @@ def test_larger_capacity_gives_the_same_answer():
     b = np.asarray(forest_predict(wide, x, n_trees=8))
     np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(a, reference_probs(forest, x, [1, 2]), rtol=0, atol=TOL)
+
+
+def _lane_depths(forest, x) -> np.ndarray:
+    """Depth of the leaf each (row, tree) lane ends in, from sklearn's own decision paths."""
+    return np.concatenate([np.asarray(e.decision_path(x).sum(axis=1)).ravel() - 1 for e in forest.estimators_])
+
+
+@pytest.mark.parametrize("noisy_share", [0.02, 1.0])
+def test_deep_forest_staged_walk_matches_sklearn(noisy_share):
+    """forest_predict gathers the lanes still walking into a smaller array in forests 32+ deep.
+    A small noisy region makes trees deep while most rows end shallow (the gathered path); labels
+    noisy everywhere leave too many lanes walking to gather (the path that walks them all)."""
+    rng = np.random.default_rng(21)
+    x = rng.uniform(-1, 1, size=(6000, 3)).astype(np.float32)
+    noisy = np.abs(x[:, 1]) < noisy_share
+    y = np.where(noisy, rng.integers(0, 2, len(x)), (x[:, 0] > 0).astype(int))
+    forest = RandomForestClassifier(n_estimators=6, random_state=0, n_jobs=1).fit(x, y)
+    arrays = export_forest(forest, [1], n_trees=6)
+    _, depth_cap = capacities(arrays, 6)
+    assert depth_cap >= 32
+    rows = rng.uniform(-1, 1, size=(400, 3)).astype(np.float32)
+    deep_share = (_lane_depths(forest, rows) > 16).mean()
+    assert (deep_share < 1 / 8) if noisy_share < 1 else (deep_share > 1 / 8)
+    got = np.asarray(jax.jit(partial(forest_predict, n_trees=6))(arrays, rows))
+    np.testing.assert_allclose(got, reference_probs(forest, rows, [1]), rtol=0, atol=TOL)
 
 
 def test_refits_keep_capacity_non_decreasing():
