@@ -2,7 +2,7 @@
 
 Run by hand (not a test):
 
-    .venv/bin/python benchmarks/shield_query.py            # ~1 minute on 2 cores
+    .venv/bin/python benchmarks/shield_query.py            # ~3 minutes on 2 cores
     .venv/bin/python benchmarks/shield_query.py --help
 
 For each environment it collects transitions with random actions through `make_vector_env`
@@ -18,6 +18,7 @@ import os
 import platform
 import sys
 import time
+from functools import partial
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -25,9 +26,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shield import AdaptiveShield, make_vector_env, step_outcome  # noqa: E402
+from shield import AdaptiveShield, forest_predict, make_vector_env, step_outcome  # noqa: E402
 
-ENVS = ("CartPole-v1", "LunarLanderContinuous-v3")
+ENVS = ("CartPole-v1", "LunarLander-v3", "InvertedPendulum-v5", "LunarLanderContinuous-v3")
 
 
 def collect(env_id: str, steps: int, num_envs: int, seed: int):
@@ -71,7 +72,7 @@ def sklearn_columns(shield: AdaptiveShield, x: np.ndarray) -> np.ndarray:
 
 
 def bench_env(env_id: str, args) -> tuple[list[dict], dict]:
-    steps = args.steps if env_id.startswith("CartPole") else args.lander_steps
+    steps = args.steps if env_id.startswith("CartPole") else args.other_steps
     t0 = time.perf_counter()
     obs, actions, unsafe = collect(env_id, steps, args.num_envs, args.seed)
     collect_s = time.perf_counter() - t0
@@ -101,9 +102,18 @@ def bench_env(env_id: str, args) -> tuple[list[dict], dict]:
         compile_s = time.perf_counter() - t0
         err = float(np.abs(compiled - sklearn_columns(shield, x)).max())
         assert err <= 1e-6, f"{env_id}, {rows} rows: compiled predictor differs from sklearn by {err}"
-        jax_us = median_us(lambda: shield._predict(shield.arrays, xj).block_until_ready(), args.reps, 20)
+        plain = jax.jit(partial(forest_predict, n_trees=shield.n_estimators, compact=False))
+        assert np.array_equal(np.asarray(plain(shield.arrays, xj)), compiled), "plain walk differs"
+        # The two walks alternate in rounds, so that load on the machine hits both alike.
+        jax_us, plain_us = [], []
+        for _ in range(args.rounds):
+            jax_us.append(median_us(lambda: shield._predict(shield.arrays, xj).block_until_ready(),
+                                    args.reps // args.rounds, 5))
+            plain_us.append(median_us(lambda: plain(shield.arrays, xj).block_until_ready(),
+                                      args.reps // args.rounds, 5))
+        jax_us, plain_us = float(np.median(jax_us)), float(np.median(plain_us))
         sk_us = median_us(lambda: shield.forest.predict_proba(x), args.sklearn_reps, 5)
-        rows_out.append({"env": env_id, "rows": rows, "jax_us": jax_us, "sk_us": sk_us, "err": err,
+        rows_out.append({"env": env_id, "rows": rows, "jax_us": jax_us, "plain_us": plain_us, "sk_us": sk_us, "err": err,
                          "first_call_s": compile_s})
     return rows_out, info
 
@@ -112,11 +122,13 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--steps", type=int, default=40_000, help="CartPole-v1 random-action steps to fit on")
-    parser.add_argument("--lander-steps", type=int, default=20_000,
-                        help="LunarLanderContinuous-v3 random-action steps to fit on")
+    parser.add_argument("--other-steps", type=int, default=20_000,
+                        help="random-action steps to fit on for the other environments")
     parser.add_argument("--num-envs", type=int, default=8, help="vector env width for collection")
-    parser.add_argument("--rows", type=int, nargs="+", default=[1, 8, 64, 80], help="batch sizes to time")
+    parser.add_argument("--rows", type=int, nargs="+", default=[1, 16, 64, 160], help="batch sizes to time")
     parser.add_argument("--reps", type=int, default=300, help="timed calls of the compiled predictor per size")
+    parser.add_argument("--rounds", type=int, default=6,
+                        help="alternating rounds of the compiled and plain walks (medians of round medians)")
     parser.add_argument("--sklearn-reps", type=int, default=40, help="timed predict_proba calls per size")
     parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
     parser.add_argument("--seed", type=int, default=0)
@@ -132,10 +144,13 @@ def main(argv=None) -> None:
           f"jax {jax.__version__} on {jax.default_backend()}; AdaptiveShield defaults "
           f"(n_estimators=50, memory_cap=20000, n_jobs=2); load average {os.getloadavg()[0]:.1f} "
           f"(timings are inflated when other work shares the cores)\n")
-    print("| env | rows | compiled (us/call) | sklearn predict_proba (us/call) | speed-up | max abs diff |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print("compiled = forest_predict as the scripts call it; plain walk = the same without gathering\n"
+          "the lanes still walking (compact=False), measured in alternating rounds; same answers.\n")
+    print("| env | rows | compiled (us/call) | plain walk (us/call) | sklearn predict_proba (us/call) "
+          "| vs sklearn | max abs diff |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for r in results:
-        print(f"| {r['env']} | {r['rows']} | {r['jax_us']:.0f} | {r['sk_us']:.0f} | "
+        print(f"| {r['env']} | {r['rows']} | {r['jax_us']:.0f} | {r['plain_us']:.0f} | {r['sk_us']:.0f} | "
               f"{r['sk_us'] / r['jax_us']:.1f}x | {r['err']:.1e} |")
     print()
     print("| env | random steps | unsafe | memory rows | fit (s) | node / depth capacity |")

@@ -105,9 +105,10 @@ _MIN_REMAINING = 16
 _MIN_LANES = 8
 
 
-def forest_predict(arrays: ForestArrays, x: jax.Array, n_trees: int) -> jax.Array:
+def forest_predict(arrays: ForestArrays, x: jax.Array, n_trees: int, compact: bool = True) -> jax.Array:
     """Mean leaf value over the trees for each row of `x` (R, n_features) -> (R, n_out).
-    Pure and jittable; `n_trees` is static. Not for use under vmap (its stages are lax.cond)."""
+    Pure and jittable; `n_trees` and `compact` are static (`compact=False` walks every lane all the
+    way: the same answer, for benchmarks). Not for use under vmap (its stages are lax.cond)."""
     x = jnp.asarray(x, jnp.float32)
     rows, n_features = x.shape
     capacity = arrays.feature.shape[0] // n_trees
@@ -121,11 +122,12 @@ def forest_predict(arrays: ForestArrays, x: jax.Array, n_trees: int) -> jax.Arra
         def descend(_, node):
             xf = x_flat[row_start + arrays.feature[node]]
             return jnp.where(xf <= arrays.threshold[node], node + 1, arrays.right[node])
-        return jax.lax.fori_loop(0, steps, descend, node) if steps > 0 else node
+        # Unrolled by 2: XLA then fuses two levels into one kernel (half the kernel launches).
+        return jax.lax.fori_loop(0, steps, descend, node, unroll=2) if steps > 0 else node
 
     def staged(node, row_start, done, stop):
         keep = node.shape[0] // _STAGE_KEEP
-        if depth - stop < _MIN_REMAINING or keep < _MIN_LANES:
+        if not compact or depth - stop < _MIN_REMAINING or keep < _MIN_LANES:
             return walk(node, row_start, depth - done)
         node = walk(node, row_start, stop - done)
         walking = arrays.right[node] != node

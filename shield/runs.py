@@ -181,6 +181,18 @@ def enable_compile_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+def run_jax_inline() -> None:
+    """Run each jitted call on the calling thread instead of handing it to JAX's CPU dispatch
+    thread. The scripts wait for almost every call at once (the env needs the action), so the
+    hand-off buys nothing and its wake-ups cost: a 1-row shield query took 242 us with async
+    dispatch and 87 us without on an idle 2-core machine of this class. Results are unchanged.
+    PSPO_JAX_ASYNC=1 keeps JAX's default."""
+    import jax
+
+    if os.environ.get("PSPO_JAX_ASYNC", "0") != "1":
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
+
+
 def cli_main(args_class, script: str, validate, main) -> None:
     """The scripts' entry point. Everything a user can cause or meet ends in one line on stderr
     and a non-zero exit, never a traceback: bad input (2), a non-finite loss (3), an interruption
@@ -193,6 +205,7 @@ def cli_main(args_class, script: str, validate, main) -> None:
         print(f"{args.resume}: already finished ({checkpoint['epoch']} of {args.epochs} epochs)", file=sys.stderr)
         sys.exit(0)
     enable_compile_cache()
+    run_jax_inline()
     try:
         main(args, spec, checkpoint)
     except StopRequested as e:
