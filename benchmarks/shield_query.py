@@ -27,6 +27,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from shield import AdaptiveShield, forest_predict, make_vector_env, step_outcome  # noqa: E402
+from shield.runs import run_jax_inline  # noqa: E402
 
 ENVS = ("CartPole-v1", "LunarLander-v3", "InvertedPendulum-v5", "LunarLanderContinuous-v3")
 
@@ -133,6 +134,7 @@ def main(argv=None) -> None:
     parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    run_jax_inline()  # as the training scripts run (PSPO_JAX_ASYNC=1: JAX's default)
 
     results, infos = [], []
     for env_id in args.envs:
