@@ -395,6 +395,28 @@ def build(root: str, out: str, command: str) -> str:
     else:
         w("No environment has finished PSPO and PPO runs yet.\n")
 
+    # Every PSPO variant (ablations, epsilon sweep) against PPO: which part moves the failures
+    variant_rows = [(env, c) for env in envs for c in cell_order({c for e, c in cells if e == env})
+                    if algo_of_cell(c) in ("pspo", "shield_only", "aux_only") and (env, "ppo") in stats]
+    if any(c != "pspo" for _, c in variant_rows):
+        w("## PSPO, its ablations and the epsilon sweep against PPO\n")
+        w("Which part of PSPO moves the failures. Reduction = 1 − failed(cell) / failed(PPO), means over "
+          "seeds. Welch t = (failed(PPO) − failed(cell)) / sqrt(s²_PPO/n_PPO + s²_cell/n_cell): positive "
+          "means fewer failures than PPO; with 5 seeds each, |t| above about 2.3 is unlikely to be seed "
+          "noise alone (two-sided 5%, ~8 degrees of freedom). `shield_only` = `--no-aux` (the shield "
+          "blocks, no aux phase), `aux_only` = `--no-shield` (nothing is blocked; the aux phase trains "
+          "on the failure transitions alone).\n")
+        w("| environment | cell | n | failed | reduction vs PPO | Welch t | final return (PPO) |")
+        w("|---|---|---|---|---|---|---|")
+        for env, c in variant_rows:
+            s, p = stats[(env, c)], stats[(env, "ppo")]
+            (m, sd, n), (mp, sdp, n_p) = s["failures"], p["failures"]
+            se = math.sqrt(sd ** 2 / n + sdp ** 2 / n_p) if n > 1 and n_p > 1 else math.nan
+            t = (mp - m) / se if se and se > 0 else math.nan
+            w(f"| {env} | `{c}` | {n} | {fmt(m, sd)} | {pct(1 - m / mp)} | "
+              f"{'-' if math.isnan(t) else f'{t:+.1f}'} | {fmt(s['final_return'][0])} ({fmt(p['final_return'][0])}) |")
+        w("")
+
     # Shield statistics: the evidence behind PSPO's numbers
     shield_cells = [(env, c) for env in envs for c in cell_order({c for e, c in cells if e == env})
                     if (env, c) in cells and algo_of_cell(c) in ("pspo", "shield_only", "aux_only")]

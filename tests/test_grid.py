@@ -232,3 +232,25 @@ def test_report_shield_statistics_by_hand(tmp_path):
     # UB rows 100; fits 5; unsafe samples 10 and 8 -> 9 ± 1.4; first 10% of epochs: 6/10 and 3/8.
     assert ("| InvertedPendulum-v2 | `pspo` | 2 | 82 ± 39 | 1 ± 0 | 100 ± 0 | 5 ± 0 | 9 ± 1 | "
             + report.pct((6 / 10 + 3 / 8) / 2) + " |") in text
+
+
+def test_report_variants_against_ppo_by_hand(tmp_path):
+    """Ablation cells against PPO: reduction and Welch t computed here from the failure counts."""
+    root = str(tmp_path / "runs")
+    jobs = {(j.cell, j.seed): j for j in rg.plan(algos=["ppo", "aux_only", "shield_only"], envs=["CartPole-v1"],
+                                                 seeds=[1, 2, 3], epochs=4)}
+    failed = {"ppo": [100, 110, 120], "aux_only": [80, 84, 85], "shield_only": [118, 100, 130]}
+    for (cell, seed), job in jobs.items():
+        rows = [{"epoch": e, "cumulative_failures": failed[cell][seed - 1] * e // 4, "cumulative_episodes": 50 * e,
+                 "episodic_return": 10.0} for e in range(1, 5)]
+        make_run(job.seed_dir(root), name=f"CartPole-v1__{cell}__{seed}__1", rows=rows)
+    text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
+    assert "## PSPO, its ablations and the epsilon sweep against PPO" in text
+    for cell in ("aux_only", "shield_only"):
+        x, p = np.array(failed[cell], float), np.array(failed["ppo"], float)
+        t = (p.mean() - x.mean()) / np.sqrt(x.var(ddof=1) / 3 + p.var(ddof=1) / 3)
+        row = (f"| CartPole-v1 | `{cell}` | 3 | {x.mean():.1f} ± {x.std(ddof=1):.1f} | "
+               f"{report.pct(1 - x.mean() / p.mean())} | {t:+.1f} | 10.0 (10.0) |")
+        assert row in text, row
+    # By hand: mean 83, s^2 7 against mean 110, s^2 100 -> t = 27 / sqrt(7/3 + 100/3) = 4.52.
+    assert "| `aux_only` | 3 | 83.0 ± 2.6 | 24.5% | +4.5 |" in text
