@@ -22,6 +22,10 @@ It prints a markdown report and writes it to --out (default benchmarks/SPEED.md)
    that fills the memory cap), at the batch the scripts query, answers compared;
 4. shield refit: seconds per fit at the memory cap, and (with --run-dir) the share of a run's wall
    time spent fitting;
+5. the paper's full CartPole experiment, the user's command `python pspo_discrete.py` (100 epochs x
+   4000 steps, evaluation and checkpoints as by default), process wall time from start to exit:
+   first with an empty JAX compilation cache, then again with the cache that run filled
+   (--no-full-run skips it);
 
 then checks the issue's targets (met / missed). Timings on a shared machine are inflated: the
 header records the load average before and after.
@@ -69,6 +73,7 @@ TARGET_COLLECT_OVER_LIMIT = 0.25
 COLLECT_TARGET_ENVS = ("LunarLander-v3", "LunarLanderContinuous-v3", "InvertedPendulum-v5")
 TARGET_FIT_SHARE = 0.10
 TARGET_QUERY_SPEEDUP = 20.0
+TARGET_FULL_CARTPOLE_S = 60.0
 
 
 def log(msg: str) -> None:
@@ -336,6 +341,32 @@ def verdict(ok) -> str:
     return "n/a" if ok is None else ("**met**" if ok else "**missed**")
 
 
+def full_cartpole(timeout: float) -> list[dict]:
+    """`python pspo_discrete.py` to the end, twice: with an empty compilation cache, then warm."""
+    out = []
+    with tempfile.TemporaryDirectory(prefix="pspo_full_") as tmp:
+        cache = os.path.join(tmp, "jax_cache")
+        for label in ("empty compilation cache", "warm compilation cache"):
+            run_dir = os.path.join(tmp, label.split()[0])
+            cmd = [sys.executable, "pspo_discrete.py", "--output-dir", run_dir, "--quiet"]
+            start = time.perf_counter()
+            try:
+                proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout,
+                                      env={**os.environ, "PSPO_JAX_CACHE": cache})
+                rc = proc.returncode
+            except subprocess.TimeoutExpired:
+                rc = f"timeout after {timeout:.0f} s"
+            wall = time.perf_counter() - start
+            paths = glob.glob(os.path.join(run_dir, "*", "metrics.csv"))
+            rows = list(csv.DictReader(open(paths[0], newline=""))) if paths else []
+            out.append({"label": label, "rc": rc, "process_s": wall, "epochs": len(rows),
+                        "train_s": float(rows[-1]["wall_time"]) if rows else None,
+                        "compile_s": sum(float(r["compile_seconds"] or 0) for r in rows),
+                        "failed": rows[-1]["cumulative_failures"] if rows else None,
+                        "episodes": rows[-1]["cumulative_episodes"] if rows else None})
+    return out
+
+
 def build_report(ctx: dict) -> str:
     L = []
     add = L.append
@@ -449,6 +480,19 @@ def build_report(ctx: dict) -> str:
                 f"{s['flags']} | {s['fit_s']:.1f} | {s['wall_s']:.1f} | {fmt(s['share'], '.1%')} |")
     add("")
 
+    if ctx.get("full"):
+        add("## 5. The paper's full CartPole experiment: `python pspo_discrete.py`")
+        add("")
+        add("100 epochs x 4000 steps with the defaults (evaluation every 10 epochs, checkpoints), process "
+            "wall time from start to exit (imports, env set-up and compiles included). `wall_time` is the "
+            "script's own clock from its first epoch to its last.")
+        add("")
+        add("| run | exit | epochs | process wall s | wall_time s | compile s | failed / episodes |")
+        add("|---|---:|---:|---:|---:|---:|---|")
+        for f in ctx["full"]:
+            add(f"| {f['label']} | {f['rc']} | {f['epochs']} | {f['process_s']:.1f} | "
+                f"{fmt(f['train_s'], '.1f')} | {f['compile_s']:.1f} | {f['failed']} / {f['episodes']} |")
+        add("")
     add("## Targets (issue 7)")
     add("")
     add("| target | measured | verdict |")
@@ -472,8 +516,11 @@ def targets(ctx: dict) -> list[tuple[str, str, object]]:
             label = next(lbl for k, lbl, _ in r["variants"] if k == key)
             p = sps(r, key)
             ratio = p / ppo if p and ppo else None
+            no_fit = r["runs"][key].get("sps_no_fit")
+            why = (f" (refits taken out: {fmt(no_fit / ppo, '.0%')})"
+                   if no_fit and ppo and ratio is not None and ratio < TARGET_PSPO_OVER_PPO else "")
             out.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
-                        f"{fmt(p)} / {fmt(ppo)} = {fmt(ratio, '.0%')}",
+                        f"{fmt(p)} / {fmt(ppo)} = {fmt(ratio, '.0%')}{why}",
                         None if ratio is None else ratio >= TARGET_PSPO_OVER_PPO))
     for env, r in envs.items():
         gym_id = r["gym_id"]
@@ -510,10 +557,19 @@ def targets(ctx: dict) -> list[tuple[str, str, object]]:
     if not shares:
         out.append((f"shield fitting <= {TARGET_FIT_SHARE:.0%} of a Table 2 run's wall time",
                     "n/a (pass --run-dir)", None))
-    for s in shares:
-        partial_note = "" if s["table2"] else f"; NOT a Table 2 run: {s['epochs']} epochs, budget {s['table2_budget']}"
-        out.append((f"{s['env']}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the run's wall time",
-                    f"{s['share']:.1%} ({os.path.basename(s['path'])}{partial_note})", s["share"] <= TARGET_FIT_SHARE))
+    by_env = {}
+    for sh in shares:
+        by_env.setdefault((sh["env"], sh["table2"]), []).append(sh["share"])
+    for (env, table2), vals in by_env.items():
+        note = "" if table2 else "; NOT Table 2 runs"
+        out.append((f"{env}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the run's wall time",
+                    f"median {median(vals):.1%}, {min(vals):.1%}-{max(vals):.1%} over {len(vals)} run(s){note}",
+                    max(vals) <= TARGET_FIT_SHARE))
+    for f in ctx.get("full") or []:
+        ok = f["rc"] == 0 and f["epochs"] == 100
+        out.append((f"`python pspo_discrete.py` (CartPole, 100 x 4000) under {TARGET_FULL_CARTPOLE_S:.0f} s, {f['label']}",
+                    f"{f['process_s']:.1f} s" + ("" if ok else f" (exit {f['rc']}, {f['epochs']} epochs)"),
+                    ok and f["process_s"] < TARGET_FULL_CARTPOLE_S))
     for env, r in envs.items():
         for q in r["shield"]["queries"]:
             out.append((f"{env}: compiled query >= {TARGET_QUERY_SPEEDUP:.0f}x faster than predict_proba, {q['batch']}",
@@ -531,6 +587,8 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default=os.path.join("benchmarks", "SPEED.md"), help="markdown file to write")
     parser.add_argument("--run-dir", action="append", default=[], metavar="DIR",
                         help="a PSPO run directory (or a folder above run directories) for the fit share; repeatable")
+    parser.add_argument("--no-full-run", action="store_true",
+                        help="skip section 5 (the full CartPole run, twice: ~2 minutes)")
     parser.add_argument("--quick", action="store_true", help="smoke test: 1 measured epoch, fewer repeats")
     parser.add_argument("--limit-steps", type=int, default=8000, help="env steps per timed random-action repeat")
     parser.add_argument("--limit-repeats", type=int, default=5, help="timed random-action repeats")
@@ -583,6 +641,10 @@ def main(argv=None) -> None:
         ctx["envs"][env] = r
 
     ctx["shares"] = [s for d in args.run_dir for s in fit_share(d)]
+    if not args.no_full_run:
+        log("full CartPole run: python pspo_discrete.py (empty, then warm compilation cache)")
+        ctx["full"] = full_cartpole(args.timeout)
+        log("full CartPole run: " + ", ".join(f"{f['process_s']:.0f} s" for f in ctx["full"]))
     ctx["load_after"] = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     ctx["total_s"] = time.perf_counter() - t_start
     report = build_report(ctx)
