@@ -95,14 +95,16 @@ def capacities(arrays: ForestArrays, n_trees: int) -> tuple[int, int]:
 # fitted on random-action data: 0.1-1.5% of the row x tree lanes are still inside a tree after 16
 # steps, <0.2% after 20), so in deep forests the lanes still walking after 16 steps are gathered
 # into an eighth-size array, and again every 8 steps. Gathering costs about as much as 5 steps
-# over every lane, so it is done only where at least 16 steps remain after it. When more lanes
-# are still walking than a stage keeps, the remaining steps walk them all: the answer is exact
-# either way, only the cost changes.
+# over every lane, so it is done only where at least 16 steps remain after it, and only for
+# batches of at least 2048 lanes (on an idle machine its extra kernels cost more than they save
+# at the scripts' 16 rows x 50 trees). When more lanes are still walking than a stage keeps, the
+# remaining steps walk them all: the answer is exact either way, only the cost changes.
 _FIRST_STAGE = 16
 _STAGE_STEPS = 8
 _STAGE_KEEP = 8
 _MIN_REMAINING = 16
 _MIN_LANES = 8
+_MIN_BATCH_LANES = 2048
 
 
 def forest_predict(arrays: ForestArrays, x: jax.Array, n_trees: int, compact: bool = True) -> jax.Array:
@@ -117,6 +119,7 @@ def forest_predict(arrays: ForestArrays, x: jax.Array, n_trees: int, compact: bo
     # One lane per (row, tree): the node it is at, and where its row starts in x_flat.
     node = jnp.tile(jnp.arange(n_trees, dtype=jnp.int32) * capacity, rows)
     row_start = jnp.repeat(jnp.arange(rows, dtype=jnp.int32) * n_features, n_trees)
+    gather_lanes = compact and rows * n_trees >= _MIN_BATCH_LANES
 
     def walk(node, row_start, steps):
         def descend(_, node):
@@ -127,7 +130,7 @@ def forest_predict(arrays: ForestArrays, x: jax.Array, n_trees: int, compact: bo
 
     def staged(node, row_start, done, stop):
         keep = node.shape[0] // _STAGE_KEEP
-        if not compact or depth - stop < _MIN_REMAINING or keep < _MIN_LANES:
+        if not gather_lanes or depth - stop < _MIN_REMAINING or keep < _MIN_LANES:
             return walk(node, row_start, depth - done)
         node = walk(node, row_start, stop - done)
         walking = arrays.right[node] != node
