@@ -34,8 +34,7 @@ class EnvSpec:
     discrete: bool
 
     def safe(self, obs) -> bool:
-        # tolist() gives Python floats, exactly the float64 values of the float32 observation.
-        return bool(self.is_safe(dict(zip(self.obs_names, np.asarray(obs).tolist()))))
+        return bool(self.is_safe(dict(zip(self.obs_names, np.asarray(obs, dtype=np.float64).tolist()))))
 
 
 def _pole_safe(o: Mapping[str, float]) -> bool:
@@ -108,9 +107,6 @@ class SafetyWrapper(gym.Wrapper):
 def make_env(env_id: str, penalty: float | None = None, verbose: bool = True, **kwargs) -> gym.Env:
     """One safety-wrapped env. `penalty` defaults to the Table 1 value."""
     spec = resolve_env(env_id, verbose)
-    # gymnasium's passive checker only validates the first reset/step of envs it already ships;
-    # without it each step is one wrapper call shorter. Pass disable_env_checker=False to keep it.
-    kwargs.setdefault("disable_env_checker", True)
     env = gym.make(spec.gym_id, **kwargs)
     return SafetyWrapper(env, spec, spec.penalty if penalty is None else penalty)
 
@@ -124,10 +120,6 @@ class SafeVectorEnv(gym.vector.SyncVectorEnv):
 
     def step(self, actions):
         n = self.num_envs
-        if isinstance(self.single_action_space, gym.spaces.Discrete):
-            # Python ints: the same actions, but the envs' `action_space.contains` check takes its
-            # fast path (a numpy integer costs a dtype inspection: ~a quarter of a CartPole step).
-            actions = np.asarray(actions).tolist()
         finished = np.zeros(n, dtype=bool)
         unsafe = np.zeros(n, dtype=bool)
         final_obs = None
