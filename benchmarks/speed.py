@@ -495,6 +495,8 @@ def build_report(ctx: dict) -> str:
         add("")
     add("## Targets (issue 7)")
     add("")
+    add('Why the missed targets miss (refits above all; "refits taken out" is the same run\'s sps with the fit seconds removed), what was done and what is left for a decision: README.md, section Performance.')
+    add("")
     add("| target | measured | verdict |")
     add("|---|---|---|")
     for name, measured, ok in targets(ctx):
