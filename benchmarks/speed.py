@@ -358,7 +358,10 @@ def full_cartpole(timeout: float) -> list[dict]:
                 rc = f"timeout after {timeout:.0f} s"
             wall = time.perf_counter() - start
             paths = glob.glob(os.path.join(run_dir, "*", "metrics.csv"))
-            rows = list(csv.DictReader(open(paths[0], newline=""))) if paths else []
+            rows = []
+            if paths:
+                with open(paths[0], newline="") as f:
+                    rows = list(csv.DictReader(f))
             out.append({"label": label, "rc": rc, "process_s": wall, "epochs": len(rows),
                         "train_s": float(rows[-1]["wall_time"]) if rows else None,
                         "compile_s": sum(float(r["compile_seconds"] or 0) for r in rows),

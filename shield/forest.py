@@ -84,7 +84,8 @@ def export_forest(forest, label_columns: list[int], n_trees: int, node_capacity:
             for j, label in enumerate(label_columns):
                 if label in col_of:
                     value[sl, j] = v[:, col_of[label]]
-    return ForestArrays(jnp.asarray(feature), jnp.asarray(threshold), jnp.asarray(right), jnp.asarray(value), jnp.zeros(depth_capacity, jnp.int32))
+    return ForestArrays(jnp.asarray(feature), jnp.asarray(threshold), jnp.asarray(right), jnp.asarray(value),
+                        jnp.zeros(depth_capacity, jnp.int32))
 
 
 def capacities(arrays: ForestArrays, n_trees: int) -> tuple[int, int]:

@@ -184,8 +184,7 @@ def enable_compile_cache() -> None:
 def run_jax_inline() -> None:
     """Run each jitted call on the calling thread instead of handing it to JAX's CPU dispatch
     thread. The scripts wait for almost every call at once (the env needs the action), so the
-    hand-off buys nothing and its wake-ups cost: a 1-row shield query took 242 us with async
-    dispatch and 87 us without on an idle 2-core machine of this class. Results are unchanged.
+    hand-off buys nothing and adds a thread wake-up to every call. Results are unchanged.
     PSPO_JAX_ASYNC=1 keeps JAX's default."""
     import jax
 
