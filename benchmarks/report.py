@@ -424,11 +424,13 @@ def build(root: str, out: str, command: str) -> str:
         w("## Shield statistics (PSPO and its ablations)\n")
         w("Per run, summed over training (mean over seeds): candidates the shield blocked, steps where it "
           "blocked every candidate (fallback), unsafe-buffer rows the aux phase trained on, forest fits; at the "
-          "end: unsafe samples in the shield memory; and the share of all failures that happened in the "
-          "first 10% of the epochs (failures the shield could not yet know about).\n")
+          "end: unsafe samples in the shield memory; the share of all failures that happened in the "
+          "first 10% of the epochs (failures the shield could not yet know about); and the seconds spent "
+          "fitting the forest, with their share of the run's wall time (sum of `shield_fit_seconds` / last "
+          "`wall_time`; the runs shared the machine's cores with the grid's other workers).\n")
         w("| environment | cell | n | blocked candidates | fallbacks | unsafe-buffer rows | fits | unsafe samples "
-          "| failures in the first 10% of epochs |")
-        w("|---|---|---|---|---|---|---|---|---|")
+          "| failures in the first 10% of epochs | fit s (share of wall time) |")
+        w("|---|---|---|---|---|---|---|---|---|---|")
         for env, c in shield_cells:
             ms = [r.metrics for r in cells[(env, c)]]
 
@@ -445,9 +447,13 @@ def build(root: str, out: str, command: str) -> str:
                 f = m.get("failures", np.array([]))
                 k = max(1, len(f) // 10)
                 early.append(np.nansum(f[:k]) / max(np.nansum(f), 1.0))
+            timed = [m for m in ms if "shield_fit_seconds" in m and "wall_time" in m]
+            fit_s = [float(np.nansum(m["shield_fit_seconds"])) for m in timed]
+            share = [f / _last_finite(m["wall_time"]) for f, m in zip(fit_s, timed)]
+            fit_txt = f"{fmt(*mean_std(fit_s)[:2], digits=0)} ({pct(float(np.mean(share)))})" if timed else "-"
             w(f"| {env} | `{c}` | {len(ms)} | {total('blocked_candidates')} | {total('fallbacks')} "
               f"| {total('unsafe_buffer_size')} | {last('shield_fits')} | {last('shield_unsafe_samples')} "
-              f"| {pct(float(np.mean(early)))} |")
+              f"| {pct(float(np.mean(early)))} | {fit_txt} |")
         w("")
 
     # All cells

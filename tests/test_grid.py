@@ -225,13 +225,15 @@ def test_report_shield_statistics_by_hand(tmp_path):
             rows.append({"epoch": e, "failures": failures[seed][e - 1], "cumulative_failures": cum,
                          "cumulative_episodes": 3 * e, "episodic_return": 1.0, "blocked_candidates": seed * e,
                          "fallbacks": 1 if e == 1 else 0, "unsafe_buffer_size": 10, "shield_fits": e // 2,
-                         "shield_unsafe_samples": cum})
+                         "shield_unsafe_samples": cum, "shield_fit_seconds": seed * 0.5 if e % 2 == 0 else 0.0,
+                         "wall_time": 10.0 * e})
         make_run(job.seed_dir(root), name="InvertedPendulum-v5__pspo__%d__1" % seed, rows=rows)
     text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
     # blocked: seed 1 sums 1..10 = 55, seed 2 twice that = 110 -> 82.5 ± 38.9 (ddof 1); fallbacks 1;
-    # UB rows 100; fits 5; unsafe samples 10 and 8 -> 9 ± 1.4; first 10% of epochs: 6/10 and 3/8.
+    # UB rows 100; fits 5; unsafe samples 10 and 8 -> 9 ± 1.4; first 10% of epochs: 6/10 and 3/8;
+    # fit seconds 5 x 0.5 = 2.5 and 5 x 1.0 = 5 -> 4 ± 2 (rounded), of 100 s wall: 2.5% and 5% -> 3.75%.
     assert ("| InvertedPendulum-v2 | `pspo` | 2 | 82 ± 39 | 1 ± 0 | 100 ± 0 | 5 ± 0 | 9 ± 1 | "
-            + report.pct((6 / 10 + 3 / 8) / 2) + " |") in text
+            + report.pct((6 / 10 + 3 / 8) / 2) + " | 4 ± 2 (" + report.pct(0.0375) + ") |") in text
 
 
 def test_report_variants_against_ppo_by_hand(tmp_path):
