@@ -395,17 +395,18 @@ def build(root: str, out: str, command: str) -> str:
     else:
         w("No environment has finished PSPO and PPO runs yet.\n")
 
-    # Every PSPO variant (ablations, epsilon sweep) against PPO: which part moves the failures
+    # Every PSPO variant (ablations, epsilon sweep, other flags) against PPO: which part moves the failures
     variant_rows = [(env, c) for env in envs for c in cell_order({c for e, c in cells if e == env})
                     if algo_of_cell(c) in ("pspo", "shield_only", "aux_only") and (env, "ppo") in stats]
     if any(c != "pspo" for _, c in variant_rows):
-        w("## PSPO, its ablations and the epsilon sweep against PPO\n")
+        w("## PSPO, its ablations and its variants against PPO\n")
         w("Which part of PSPO moves the failures. Reduction = 1 − failed(cell) / failed(PPO), means over "
           "seeds. Welch t = (failed(PPO) − failed(cell)) / sqrt(s²_PPO/n_PPO + s²_cell/n_cell): positive "
           "means fewer failures than PPO; with 5 seeds each, |t| above about 2.3 is unlikely to be seed "
           "noise alone (two-sided 5%, ~8 degrees of freedom). `shield_only` = `--no-aux` (the shield "
           "blocks, no aux phase), `aux_only` = `--no-shield` (nothing is blocked; the aux phase trains "
-          "on the failure transitions alone).\n")
+          "on the failure transitions alone); a suffix names the flag a cell adds (`eps0.7` = `--epsilon 0.7`, "
+          "`mem5000` = `--shield-memory 5000`; `ABBREV` in benchmarks/run_grid.py).\n")
         w("| environment | cell | n | failed | reduction vs PPO | Welch t | final return (PPO) |")
         w("|---|---|---|---|---|---|---|")
         for env, c in variant_rows:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import csv
 import datetime
 import glob
@@ -255,7 +256,18 @@ def fill_shield(spec, defaults, seed: int, max_steps: int) -> tuple[AdaptiveShie
                     "low": getattr(space, "low", None), "high": getattr(space, "high", None)}
 
 
-def bench_shield(spec, defaults, seed: int, fit_repeats: int, reps: int, sklearn_reps: int) -> dict:
+def smaller_memory(shield: AdaptiveShield, safe_rows: int) -> AdaptiveShield:
+    """A copy of `shield` whose safe reservoir holds `safe_rows` of its rows (every unsafe one kept):
+    the shield a run with `--shield-memory safe_rows` would fit on the same stream. The slots of a
+    uniform reservoir are exchangeable, so its first rows are a uniform sample of it."""
+    small = copy.deepcopy(shield)
+    small.memory_cap = small._safe_seen = min(safe_rows, shield.n_safe)
+    small._safe_x = small._safe_x[: small.memory_cap].copy()
+    return small
+
+
+def bench_shield(spec, defaults, seed: int, fit_repeats: int, reps: int, sklearn_reps: int,
+                 fit_memories=()) -> dict:
     shield, info = fill_shield(spec, defaults, seed, max_steps=50 * defaults.shield_memory)
     out = {"random_steps": info["random_steps"], "safe": shield.n_safe, "unsafe": shield.n_unsafe,
            "memory_cap": shield.memory_cap, "trees": shield.n_estimators, "queries": [], "fit_s": []}
@@ -266,6 +278,10 @@ def bench_shield(spec, defaults, seed: int, fit_repeats: int, reps: int, sklearn
         fit = shield.fit()
         out["fit_s"].append(fit["seconds"])
     out["fit_median_s"] = median(out["fit_s"])
+    out["fit_at"] = {}  # the same fit with a smaller safe reservoir: what --shield-memory would buy
+    for m in sorted(m for m in fit_memories if m < shield.n_safe):
+        small = smaller_memory(shield, m)
+        out["fit_at"][m] = median([small.fit()["seconds"] for _ in range(fit_repeats)])
     out["node_capacity"], out["depth_capacity"] = fit["node_capacity"], fit["depth_capacity"]
 
     predict = jax.jit(partial(forest_predict, n_trees=shield.n_estimators))
@@ -455,17 +471,25 @@ def build_report(ctx: dict) -> str:
 
     add("## 4. Shield refit")
     add("")
+    smaller = sorted({m for r in ctx["envs"].values() for m in r["shield"].get("fit_at", {})})
     add("| env | random steps to fill | memory rows (safe + unsafe) | trees | fit s (median of "
-        f"{ctx['fit_repeats']}) | all fits | node / depth capacity |")
-    add("|---|---:|---:|---:|---:|---|---:|")
+        f"{ctx['fit_repeats']}) | all fits | node / depth capacity |"
+        + "".join(f" fit s, {m} safe rows |" for m in smaller))
+    add("|---|---:|---:|---:|---:|---|---:|" + "---:|" * len(smaller))
     for env, r in ctx["envs"].items():
         s = r["shield"]
         if "error" in s:
-            add(f"| {env} | {s['random_steps']} | failed: {s['error']} | | | | |")
+            add(f"| {env} | {s['random_steps']} | failed: {s['error']} | | | | |" + " |" * len(smaller))
             continue
         add(f"| {env} | {s['random_steps']} | {s['safe']} + {s['unsafe']} | {s['trees']} | "
             f"{s['fit_median_s']:.2f} | {', '.join(f'{x:.2f}' for x in s['fit_s'])} | "
-            f"{s['node_capacity']} / {s['depth_capacity']} |")
+            f"{s['node_capacity']} / {s['depth_capacity']} |"
+            + "".join(f" {s['fit_at'][m]:.2f} |" if m in s["fit_at"] else " - |" for m in smaller))
+    if smaller:
+        add("")
+        add("The last columns time the same fit with a smaller safe reservoir (the first rows of this one, a "
+            "uniform sample of it; every unsafe row kept): what `--shield-memory` would buy. A smaller memory "
+            "changes the forest and so the results; the scripts' default is the memory cap above.")
     add("")
     add("Share of a run's wall time spent fitting, sum(shield_fit_seconds) / last wall_time of metrics.csv:")
     add("")
@@ -598,6 +622,8 @@ def main(argv=None) -> None:
     parser.add_argument("--limit-steps", type=int, default=8000, help="env steps per timed random-action repeat")
     parser.add_argument("--limit-repeats", type=int, default=5, help="timed random-action repeats")
     parser.add_argument("--fit-repeats", type=int, default=3, help="timed refits at the memory cap")
+    parser.add_argument("--fit-memories", type=int, nargs="*", default=[5000, 10000], metavar="ROWS",
+                        help="also time the refit with these smaller safe reservoirs (--shield-memory)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds allowed per training subprocess")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random actions and the shield")
     parser.add_argument("--keep-runs", metavar="DIR", default=None,
@@ -642,7 +668,7 @@ def main(argv=None) -> None:
             log(f"{env}: {label}: " + (v["error"] if "error" in v else f"{fmt(v['sps'])} sps") +
                 f" ({v['process_seconds']:.0f} s)")
         log(f"{env}: shield query and refit")
-        r["shield"] = bench_shield(spec, defaults, args.seed, args.fit_repeats, reps, sk_reps)
+        r["shield"] = bench_shield(spec, defaults, args.seed, args.fit_repeats, reps, sk_reps, args.fit_memories)
         ctx["envs"][env] = r
 
     ctx["shares"] = [s for d in args.run_dir for s in fit_share(d)]

@@ -247,7 +247,7 @@ def test_report_variants_against_ppo_by_hand(tmp_path):
                  "episodic_return": 10.0} for e in range(1, 5)]
         make_run(job.seed_dir(root), name=f"CartPole-v1__{cell}__{seed}__1", rows=rows)
     text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
-    assert "## PSPO, its ablations and the epsilon sweep against PPO" in text
+    assert "## PSPO, its ablations and its variants against PPO" in text
     for cell in ("aux_only", "shield_only"):
         x, p = np.array(failed[cell], float), np.array(failed["ppo"], float)
         t = (p.mean() - x.mean()) / np.sqrt(x.var(ddof=1) / 3 + p.var(ddof=1) / 3)
