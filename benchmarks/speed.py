@@ -63,6 +63,7 @@ from shield.runs import package_versions, run_jax_inline  # noqa: E402
 PAPER_ENVS = ("CartPole-v1", "LunarLander-v2", "InvertedPendulum-v2", "LunarLanderContinuous-v2")
 WARMUP_EPOCHS = 1
 EXTRA_EPSILON = 0.85  # measured as well where the Table 1 epsilon (1.0) never blocks
+SMALL_MEMORY = 5000  # PSPO with this --shield-memory (safe reservoir) measured beside the defaults
 COMMON_FLAGS = ("--eval-every", "0", "--quiet", "--checkpoint-every", "0")
 
 # Targets of issue 7.
@@ -143,8 +144,13 @@ def random_limit(gym_id: str, num_envs: int, env_steps: int, repeats: int, seed:
 def variants(spec) -> list[tuple[str, str, tuple[str, ...]]]:
     """(key, label, extra flags), run back to back in this order."""
     out = [("pspo", f"PSPO (defaults, Table 1 epsilon {spec.epsilon:g})", ())]
+    eps = ()
     if spec.epsilon >= 1.0:
-        out.append(("pspo_eps", f"PSPO --epsilon {EXTRA_EPSILON}", ("--epsilon", str(EXTRA_EPSILON))))
+        eps = ("--epsilon", str(EXTRA_EPSILON))
+        out.append(("pspo_eps", f"PSPO --epsilon {EXTRA_EPSILON}", eps))
+    # The same active shield with a smaller safe reservoir (a semantic change: another forest).
+    out.append(("pspo_mem", f"PSPO {' '.join(eps + ('--shield-memory', str(SMALL_MEMORY)))}",
+                eps + ("--shield-memory", str(SMALL_MEMORY))))
     out += [("shield_only", "shield only (--no-aux)", ("--no-aux",)),
             ("ppo", "PPO ablation / BASE1 (--no-shield --no-aux)", ("--no-shield", "--no-aux"))]
     return out
@@ -548,6 +554,9 @@ def targets(ctx: dict) -> list[tuple[str, str, object]]:
             no_fit = r["runs"][key].get("sps_no_fit")
             why = (f" (refits taken out: {fmt(no_fit / ppo, '.0%')})"
                    if no_fit and ppo and ratio is not None and ratio < TARGET_PSPO_OVER_PPO else "")
+            active = "pspo_eps" if "pspo_eps" in r["runs"] else "pspo"  # the run whose shield blocks
+            if key == active and sps(r, "pspo_mem") and ppo and ratio is not None and ratio < TARGET_PSPO_OVER_PPO:
+                why += f" (with --shield-memory {SMALL_MEMORY}: {fmt(sps(r, 'pspo_mem') / ppo, '.0%')})"
             out.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
                         f"{fmt(p)} / {fmt(ppo)} = {fmt(ratio, '.0%')}{why}",
                         None if ratio is None else ratio >= TARGET_PSPO_OVER_PPO))
