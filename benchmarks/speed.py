@@ -344,7 +344,12 @@ def fit_share(run_dir: str) -> list[dict]:
                      ("no aux" if config.get("aux") is False else None)]
             env = config.get("gym_id") or config.get("env_id", "?")
             try:
-                budget = resolve_env(env, verbose=False).epochs
+                spec = resolve_env(env, verbose=False)
+                budget = spec.epochs
+                defaults = script_defaults(script_for(spec))
+                # Shield settings other than the script's defaults change what a fit costs.
+                flags += [f"--{name.replace('_', '-')} {config[name]}" for name in ("shield_memory", "shield_trees")
+                          if name in config and config[name] != getattr(defaults, name)]
             except ValueError:
                 budget = None
             # A Table 2 run: the env's whole Table 2 budget at 4000 steps per epoch, every epoch logged.
@@ -597,10 +602,11 @@ def targets(ctx: dict) -> list[tuple[str, str, object]]:
                     "n/a (pass --run-dir)", None))
     by_env = {}
     for sh in shares:
-        by_env.setdefault((sh["env"], sh["table2"]), []).append(sh["share"])
-    for (env, table2), vals in by_env.items():
+        by_env.setdefault((sh["env"], sh["table2"], sh["flags"]), []).append(sh["share"])
+    for (env, table2, flags), vals in by_env.items():
         note = "" if table2 else "; NOT Table 2 runs"
-        out.append((f"{env}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the run's wall time",
+        what = f"{env} ({flags})" if flags else env
+        out.append((f"{what}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the run's wall time",
                     f"median {median(vals):.1%}, {min(vals):.1%}-{max(vals):.1%} over {len(vals)} run(s){note}",
                     max(vals) <= TARGET_FIT_SHARE))
     for f in ctx.get("full") or []:
