@@ -15,13 +15,14 @@ It prints a markdown report and writes it to --out (default benchmarks/SPEED.md)
    (`--eval-every 0 --quiet --checkpoint-every 0`) in three variants run back to back, PSPO
    (defaults), shield only (`--no-aux`) and the PPO ablation BASE1 (`--no-shield --no-aux`); where
    the Table 1 epsilon is 1.0 (CartPole-v1, LunarLanderContinuous-v2), which never blocks and so
-   skips the shield query, PSPO with `--epsilon 0.85` as well. From metrics.csv: medians over the
+   skips the shield query, PSPO with `--epsilon 0.85` as well, and the PSPO run whose shield blocks
+   again with `--shield-memory 5000` (a smaller safe reservoir). From metrics.csv: medians over the
    measured epochs of sps (compile excluded), collect and update seconds, and the compile seconds;
 3. shield query: the compiled JAX predictor against sklearn's predict_proba on the same forest
    (an AdaptiveShield with the scripts' default trees and memory, fitted on random-action data
    that fills the memory cap), at the batch the scripts query, answers compared;
-4. shield refit: seconds per fit at the memory cap, and (with --run-dir) the share of a run's wall
-   time spent fitting;
+4. shield refit: seconds per fit at the memory cap and with smaller safe reservoirs
+   (--fit-memories), and (with --run-dir) the share of a run's wall time spent fitting;
 5. the paper's full CartPole experiment, the user's command `python pspo_discrete.py` (100 epochs x
    4000 steps, evaluation and checkpoints as by default), process wall time from start to exit:
    first with an empty JAX compilation cache, then again with the cache that run filled
