@@ -12,7 +12,7 @@ It prints a markdown report and writes it to --out (default benchmarks/SPEED.md)
    env and safety wrapper the scripts use (`make_vector_env`, the scripts' default num_envs), in
    env steps per second, median of a few repeats;
 2. training speed: each script run as a subprocess for 1 warm-up + M measured epochs
-   (`--eval-every 0 --quiet --checkpoint-every 0`) in three variants run back to back, PSPO
+   (`--eval-every 0 --quiet --checkpoint-every 0`) in these variants, run back to back: PSPO
    (defaults), shield only (`--no-aux`) and the PPO ablation BASE1 (`--no-shield --no-aux`); where
    the Table 1 epsilon is 1.0 (CartPole-v1, LunarLanderContinuous-v2), which never blocks and so
    skips the shield query, PSPO with `--epsilon 0.85` as well, and the PSPO run whose shield blocks
@@ -638,7 +638,7 @@ def main(argv=None) -> None:
     parser.add_argument("--limit-steps", type=int, default=8000, help="env steps per timed random-action repeat")
     parser.add_argument("--limit-repeats", type=int, default=5, help="timed random-action repeats")
     parser.add_argument("--fit-repeats", type=int, default=3, help="timed refits at the memory cap")
-    parser.add_argument("--fit-memories", type=int, nargs="*", default=[5000, 10000], metavar="ROWS",
+    parser.add_argument("--fit-memories", type=int, nargs="*", default=[SMALL_MEMORY, 10000], metavar="ROWS",
                         help="also time the refit with these smaller safe reservoirs (--shield-memory)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds allowed per training subprocess")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random actions and the shield")
