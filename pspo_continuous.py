@@ -481,6 +481,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     eb_failed = np.zeros((T, E), bool)
     cand_buf = np.zeros((T, E, K, action_dim), np.float32)  # candidates as sampled (unclipped)
     blocked_buf = np.zeros((T, E, K), bool)
+    fallback_buf = np.zeros((T, E), bool)
     epsilon = np.float32(args.epsilon)
 
     # -- Resume: the checkpoint holds everything but the envs, which start fresh episodes ------
@@ -524,7 +525,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             except NonFiniteError:
                 run.save_checkpoint(epoch - 1, good_counters, **{**good_state, "shield": pickle.loads(good_state["shield"])})
                 raise
-        ep_returns, ep_lengths, n_failures, n_fallbacks, fit_seconds = [], [], 0, 0, 0.0
+        ep_returns, ep_lengths, n_failures, fit_seconds = [], [], 0, 0.0
 
         # -- Data collection phase (L4-28) ----------------------------------------------------
         recorded = 0  # EB steps [0, recorded) are in the shield memory
@@ -538,8 +539,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             eb_obs[t], eb_actions[t], eb_logp[t], eb_values[t] = obs, sampled, logp, value
             eb_executed[t] = executed
             eb_rewards[t], eb_terminated[t], eb_dones[t], eb_failed[t] = reward, terminated, done, unsafe
-            cand_buf[t], blocked_buf[t] = cands, blocked
-            n_fallbacks += int(np.asarray(fallback).sum())
+            cand_buf[t], blocked_buf[t], fallback_buf[t] = cands, blocked, fallback
             if truncated.any():  # time limit: bootstrap from V(final_obs), never a failure (GUIDE 1.6)
                 final = np.stack([info["final_obs"][i] if has_final[i] else next_obs[i] for i in range(E)])
                 eb_next_values[t] = np.where(truncated, np.asarray(value_jit(critic_state.params, final)), 0.0)
@@ -547,10 +547,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                 eb_next_values[t] = 0.0
             ep_return += reward
             ep_length += 1
-            for i in np.flatnonzero(done):
-                ep_returns.append(ep_return[i])
-                ep_lengths.append(ep_length[i])
-            ep_return[done], ep_length[done] = 0.0, 0
+            if done.any():
+                ep_returns.extend(ep_return[done])
+                ep_lengths.extend(ep_length[done])
+                ep_return[done], ep_length[done] = 0.0, 0
             n_failures += int(unsafe.sum())
             episodes_since_fit += int(done.sum())
             obs = next_obs
@@ -623,7 +623,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": run.elapsed(),
             "collect_seconds": collect_end - epoch_start, "update_seconds": end - collect_end,
             "compile_seconds": epoch_compile,
-            "blocked_candidates": int(blocked_buf.sum()), "fallbacks": n_fallbacks, "unsafe_buffer_size": n_ub,
+            "blocked_candidates": int(blocked_buf.sum()), "fallbacks": int(fallback_buf.sum()), "unsafe_buffer_size": n_ub,
             "shield_memory": shield.n_safe + shield.n_unsafe, "shield_unsafe_samples": shield.n_unsafe,
             "shield_fits": shield.n_fits, "shield_fit_seconds": fit_seconds,
             "policy_loss": float(pg_loss), "value_loss": float(v_loss), "entropy": float(entropy),

@@ -341,10 +341,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                 buf_next_values[t] = 0.0
             ep_return += reward
             ep_length += 1
-            for i in np.flatnonzero(done):
-                ep_returns.append(ep_return[i])
-                ep_lengths.append(ep_length[i])
-            ep_return[done], ep_length[done] = 0.0, 0
+            if done.any():
+                ep_returns.extend(ep_return[done])
+                ep_lengths.extend(ep_length[done])
+                ep_return[done], ep_length[done] = 0.0, 0
             n_failures += int(unsafe.sum())
             obs = next_obs
         global_step += N

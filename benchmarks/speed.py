@@ -365,6 +365,14 @@ def fit_share(run_dir: str) -> list[dict]:
 
 
 # -- report ---------------------------------------------------------------------------------------
+def free_policy_bound(limit_sps, update_s, steps_per_epoch):
+    """Steps/s a run would reach if choosing actions cost nothing: an epoch's env steps at the
+    random-action limit, then its update. What no change to the per-step code can beat."""
+    if not (limit_sps and update_s is not None and steps_per_epoch):
+        return None
+    return steps_per_epoch / (steps_per_epoch / limit_sps + update_s)
+
+
 def verdict(ok) -> str:
     return "n/a" if ok is None else ("**met**" if ok else "**missed**")
 
@@ -569,7 +577,11 @@ def targets(ctx: dict) -> list[tuple[str, str, object]]:
     for env, r in envs.items():
         gym_id = r["gym_id"]
         if gym_id.startswith("CartPole"):
-            out.append((f"{env}: PPO ablation >= {TARGET_CARTPOLE_PPO_SPS:,} sps", fmt(sps(r, "ppo")),
+            ppo = r["runs"].get("ppo", {})
+            bound = free_policy_bound(r["limit"]["sps"], ppo.get("update_s"), ppo.get("steps_per_epoch"))
+            why = (f" (with free action selection at most {fmt(bound)}: the random-action limit, then the "
+                   f"{fmt(ppo.get('update_s'), '.2f')} s update)" if bound else "")
+            out.append((f"{env}: PPO ablation >= {TARGET_CARTPOLE_PPO_SPS:,} sps", fmt(sps(r, "ppo")) + why,
                         None if sps(r, "ppo") is None else sps(r, "ppo") >= TARGET_CARTPOLE_PPO_SPS))
             for key in ("pspo", "pspo_eps"):
                 if key in r["runs"]:

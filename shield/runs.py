@@ -345,30 +345,38 @@ PPO_COLUMNS = ["policy_loss", "value_loss", "entropy", "approx_kl", "clip_fracti
 AUX_COLUMNS = ["aux_loss", "aux_kl", "distill_loss", "distill_kl_ub", "distill_kl_eb"]
 
 
+# What JAX reports through jax.monitoring for one compilation: tracing, lowering to MLIR, and the
+# XLA compile (or its load from the persistent cache). Each is recorded once, at the top level.
+COMPILE_EVENTS = frozenset({"/jax/core/compile/jaxpr_trace_duration",
+                            "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                            "/jax/core/compile/backend_compile_duration"})
+_compile_clock = [0.0]  # seconds of COMPILE_EVENTS since the first TimedJit was made
+
+
+def _count_compile(event: str, seconds: float, **_) -> None:
+    if event in COMPILE_EVENTS:
+        _compile_clock[0] += seconds
+
+
 class TimedJit:
-    """`jax.jit` whose compilations are timed, so that SPS can exclude them. One ahead-of-time
-    compiled executable per distinct argument shape signature (e.g. per shield capacity)."""
+    """`jax.jit` whose compilations are timed, so that SPS can exclude them. A call is charged the
+    compile seconds JAX reported while it ran; otherwise it is jit's own call, whose C++ fast path
+    matters here: the scripts make one call per env step (an ahead-of-time executable looked up
+    by a Python signature, as before, cost ~60 us more per call)."""
+
+    _listening = False
 
     def __init__(self, fn, **jit_kwargs):
         import jax
 
-        self._jax = jax
+        if not TimedJit._listening:
+            jax.monitoring.register_event_duration_secs_listener(_count_compile)
+            TimedJit._listening = True
         self._jitted = jax.jit(fn, **jit_kwargs)
-        self._cache = {}
         self.compile_seconds = 0.0
 
-    def _signature(self, x):
-        """(shape, dtype, weak type): what decides whether a compiled executable accepts `x`."""
-        if not hasattr(x, "dtype"):  # a Python scalar is a weakly typed 0-d array to jit
-            x = self._jax.typeof(x)
-        return x.shape, x.dtype, getattr(x, "weak_type", False)
-
     def __call__(self, *args):
-        leaves, treedef = self._jax.tree.flatten(args)
-        key = (treedef, tuple(map(self._signature, leaves)))
-        exe = self._cache.get(key)
-        if exe is None:
-            start = time.perf_counter()
-            exe = self._cache[key] = self._jitted.lower(*args).compile()
-            self.compile_seconds += time.perf_counter() - start
-        return exe(*args)
+        before = _compile_clock[0]
+        out = self._jitted(*args)
+        self.compile_seconds += _compile_clock[0] - before
+        return out

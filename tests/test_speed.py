@@ -59,3 +59,15 @@ def test_fit_share_targets_keep_non_default_memory_apart(tmp_path):
     rows = {name: ok for name, _, ok in speed.targets({"envs": {}, "shares": shares, "full": []})}
     assert rows["LunarLander-v3: shield fitting <= 10% of the run's wall time"] is False
     assert rows["LunarLander-v3 (--shield-memory 5000): shield fitting <= 10% of the run's wall time"] is True
+
+
+def test_free_policy_bound_is_env_steps_at_the_limit_then_the_update():
+    # 4000 steps at 40,000 steps/s take 0.1 s; with a 0.1 s update an epoch is 0.2 s: 20,000 steps/s.
+    assert speed.free_policy_bound(40_000, 0.1, 4000) == 20_000
+    assert speed.free_policy_bound(None, 0.1, 4000) is None
+    env = {"gym_id": "CartPole-v1", "limit": {"sps": 40_000}, "variants": [],
+           "runs": {"ppo": {"sps": 12_000, "update_s": 0.1, "steps_per_epoch": 4000}}, "shield": {"queries": []}}
+    rows = {name: (measured, ok) for name, measured, ok in speed.targets({"envs": {"CartPole-v1": env}, "shares": [],
+                                                                          "full": []})}
+    measured, ok = rows["CartPole-v1: PPO ablation >= 15,000 sps"]
+    assert ok is False and measured.startswith("12,000") and "at most 20,000" in measured
