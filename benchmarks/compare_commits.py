@@ -35,7 +35,7 @@ import tempfile
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from shield.runs import TIMING_COLUMNS  # noqa: E402
+from shield.runs import TIMING_COLUMNS, ArgumentError, check_output_file  # noqa: E402
 
 DEFAULT_COMMANDS = (
     "pspo_discrete.py --env-id CartPole-v1 --no-shield --no-aux",
@@ -146,7 +146,8 @@ def report(ctx: dict, rows: list[dict]) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--base", required=True, help="the revision to compare against (a commit, tag or branch)")
+    p.add_argument("--base", required=True, help="the revision to compare against (a commit, tag or branch; required)",
+                   default=argparse.SUPPRESS)
     p.add_argument("--head", default=None, help="the revision to measure (default: the working tree as it is)")
     p.add_argument("--command", action="append", default=None, metavar="'SCRIPT FLAGS'",
                    help="a script relative to the repository and its flags; repeatable "
@@ -160,6 +161,11 @@ def main(argv=None) -> int:
         p.error("--epochs must be >= 2 (the first epoch is not measured)")
     if args.repeats < 1:
         p.error("--repeats must be >= 1")
+    if args.out is not None:
+        try:  # minutes of work must not end in an unwritable file
+            check_output_file(args.out)
+        except ArgumentError as e:
+            p.error(str(e))
     commands = args.command or list(DEFAULT_COMMANDS)
     try:
         base = resolve(args.base)
@@ -198,7 +204,8 @@ def main(argv=None) -> int:
                 if rev is not None and os.path.isdir(os.path.join(tmp, side)):
                     git("worktree", "remove", "--force", os.path.join(tmp, side))
     ctx = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-           "command": shlex.join(["python", "benchmarks/compare_commits.py", *(argv if argv is not None else sys.argv[1:])]),
+           "command": shlex.join(["python", "benchmarks/compare_commits.py",
+                                  *(argv if argv is not None else sys.argv[1:])]),
            "base": f"{args.base} ({base[:10]})", "head": f"{args.head} ({head[:10]})" if head else "the working tree",
            "platform": platform.platform(), "cpus": os.cpu_count(), "load_before": load_before,
            "load_after": ", ".join(f"{x:.2f}" for x in os.getloadavg()), "epochs": args.epochs,

@@ -618,6 +618,14 @@ def main(argv=None) -> int:
     if not os.path.isdir(args.root):
         print(f"error: --root {args.root!r} is not a directory", file=sys.stderr)
         return 2
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from shield.runs import ArgumentError, check_output_file
+
+    try:
+        check_output_file(args.out)
+    except ArgumentError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     build(args.root, args.out, command)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0

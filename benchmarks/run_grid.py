@@ -229,6 +229,9 @@ def plan(grids=(), algos=None, envs=None, seeds=(1, 2, 3, 4, 5), flags=(), varia
     for name, _ in parse_flags([*flags, *(x for v in variants for x in v)]):
         if name in RESERVED:
             raise GridError(f"--{name} is set by the runner (use its own option), not in --flags / --variant")
+    bad_seeds = [s for s in seeds if not 0 <= int(s) < 2**32]
+    if bad_seeds:
+        raise GridError(f"seeds must be in [0, 2**32 - 1], got {bad_seeds}")
     unknown = [a for a in (algos or ()) if a not in ALGOS]
     if unknown:
         raise GridError(f"unknown algorithm(s) {unknown}; choose from {sorted(ALGOS)}")
@@ -583,6 +586,66 @@ class Runner:
         return EXIT_BUSY if self.skipped else 0
 
 
+def check_root(root: str) -> None:
+    """Refuse a --root that cannot be created or written, before anything is."""
+    sys.path.insert(0, REPO)
+    from shield.runs import ArgumentError, check_output_dir
+
+    try:
+        check_output_dir(root, "--root")
+    except ArgumentError as e:
+        raise GridError(str(e)) from None
+
+
+def _refusal(text: str) -> str:
+    """The message of a tyro parse error (a box drawn on stderr: its title, then the message)."""
+    edge = " |+-\u2502\u256d\u2570\u256e\u256f\u2500"
+    lines = [line.strip(edge) for line in text.splitlines()]
+    lines = [line for line in lines if line and not line.startswith("For full helptext")]
+    return (lines[1] if len(lines) > 1 else lines[0] if lines else "refused by its parser")[:300]
+
+
+_SCRIPT_MODULES = {}
+
+
+def check_commands(jobs, root: str) -> None:
+    """Each distinct command of a run still to start, parsed and validated by its training script's
+    own parser, in this process and writing nothing: a bad flag or value (e.g. a --steps-per-epoch
+    the envs do not divide) stops the grid here in one line, before any run directory exists."""
+    import contextlib
+    import io
+
+    sys.path.insert(0, REPO)
+    from shield.runs import ArgumentError, parse
+
+    checked = set()
+    for job in jobs:
+        if run_status(job.seed_dir(root), job.epochs).state != "fresh":
+            continue  # finished or interrupted: its saved arguments were accepted when it started
+        argv = job.start_command(root)[2:]
+        key = (job.script, tuple(a for a in argv if a not in (str(job.seed), job.seed_dir(root))))
+        if key in checked:
+            continue
+        checked.add(key)
+        if job.script not in _SCRIPT_MODULES:
+            name = "_grid_check_" + re.sub(r"\W", "_", job.script)
+            loader = importlib.util.spec_from_file_location(name, os.path.join(REPO, job.script))
+            module = importlib.util.module_from_spec(loader)
+            sys.modules[name] = module
+            loader.loader.exec_module(module)
+            _SCRIPT_MODULES[job.script] = module
+        module = _SCRIPT_MODULES[job.script]
+        shown = shlex.join(["python", job.script, *argv[:-3]])  # without --output-dir and --quiet
+        err = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+                parse(module.Args, os.path.splitext(os.path.basename(job.script))[0], module.validate, argv)
+        except ArgumentError as e:
+            raise GridError(f"{job.env}/{job.cell}: `{shown}` would be refused: {e}") from None
+        except SystemExit as e:
+            raise GridError(f"{job.env}/{job.cell}: `{shown}` would be refused: {_refusal(err.getvalue())}") from None
+
+
 def log_invocation(root: str, jobs, argv, script: str = __file__) -> None:
     """Append this invocation and the runs it planned to `<root>/grid_commands.jsonl` (for the report)."""
     os.makedirs(root, exist_ok=True)
@@ -651,6 +714,12 @@ def main(argv=None) -> int:
         print("error: the grid is empty (check --grid / --algos / --envs)", file=sys.stderr)
         return 2
     root = os.path.abspath(args.root)
+    try:
+        check_root(root)
+        check_commands(jobs, root)
+    except GridError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if args.dry_run:
         for job in jobs:
             seed_dir = job.seed_dir(root)

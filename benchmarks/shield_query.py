@@ -26,7 +26,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shield import AdaptiveShield, forest_predict, make_vector_env, step_outcome  # noqa: E402
+from shield import (AdaptiveShield, UnknownEnvError, forest_predict, make_vector_env, resolve_env,  # noqa: E402
+                    step_outcome)
 from shield.runs import run_jax_inline  # noqa: E402
 
 ENVS = ("CartPole-v1", "LunarLander-v3", "InvertedPendulum-v5", "LunarLanderContinuous-v3")
@@ -131,9 +132,14 @@ def main(argv=None) -> None:
     parser.add_argument("--rounds", type=int, default=6,
                         help="alternating rounds of the compiled and plain walks (medians of round medians)")
     parser.add_argument("--sklearn-reps", type=int, default=40, help="timed predict_proba calls per size")
-    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
+    parser.add_argument("--envs", nargs="+", default=list(ENVS), metavar="ENV",
+                        help=f"environments, paper ids or their gymnasium successors (default: {' '.join(ENVS)})")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    try:
+        args.envs = [resolve_env(e, verbose=False).gym_id for e in args.envs]
+    except UnknownEnvError as e:
+        parser.error(str(e))
     run_jax_inline()  # as the training scripts run (PSPO_JAX_ASYNC=1: JAX's default)
 
     results, infos = [], []

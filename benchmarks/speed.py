@@ -59,7 +59,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from shield import AdaptiveShield, forest_predict, make_vector_env, resolve_env, step_outcome  # noqa: E402
-from shield.runs import package_versions, run_jax_inline  # noqa: E402
+from shield.runs import (ArgumentError, check_output_dir, check_output_file, package_versions,  # noqa: E402
+                         run_jax_inline)
 
 PAPER_ENVS = ("CartPole-v1", "LunarLander-v2", "InvertedPendulum-v2", "LunarLanderContinuous-v2")
 WARMUP_EPOCHS = 1
@@ -657,6 +658,12 @@ def main(argv=None) -> None:
     parser.add_argument("--keep-runs", metavar="DIR", default=None,
                         help="keep the training runs' directories under DIR (default: temporary, removed)")
     args = parser.parse_args(argv)
+    try:  # minutes of work must not end in an unwritable file
+        check_output_file(args.out)
+        if args.keep_runs is not None:
+            check_output_dir(args.keep_runs, "--keep-runs")
+    except ArgumentError as e:
+        parser.error(str(e))
     run_jax_inline()  # as the training scripts run (PSPO_JAX_ASYNC=1: JAX's default)
     if args.quick:
         args.measured_epochs, args.limit_repeats, args.fit_repeats = 1, 3, 3

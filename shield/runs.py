@@ -54,12 +54,23 @@ def package_versions() -> dict:
     return versions
 
 
-def check_output_dir(output_dir: str) -> None:
-    """Fail before anything is written if the output directory cannot be created or written."""
-    probe = os.path.abspath(output_dir)
+def _creatable_dir(path: str) -> bool:
+    """Whether `path` is a writable directory or could be created as one."""
+    probe = os.path.abspath(path)
     while not os.path.exists(probe):
         probe = os.path.dirname(probe)
-    require(os.path.isdir(probe) and os.access(probe, os.W_OK), f"--output-dir {output_dir!r} is not writable")
+    return os.path.isdir(probe) and os.access(probe, os.W_OK)
+
+
+def check_output_dir(output_dir: str, flag: str = "--output-dir") -> None:
+    """Fail before anything is written if the output directory cannot be created or written."""
+    require(_creatable_dir(output_dir), f"{flag} {output_dir!r} is not writable")
+
+
+def check_output_file(path: str, flag: str = "--out") -> None:
+    """Fail before any work if the file could not be written when the work is done."""
+    require(not os.path.isdir(path) and _creatable_dir(os.path.dirname(os.path.abspath(path))),
+            f"{flag} {path!r} cannot be written")
 
 
 def _unique_dir(path: str) -> str:
@@ -157,10 +168,20 @@ def parse(args_class, script: str, validate, argv=None):
     args = tyro.cli(args_class, args=argv)
     checkpoint = None
     if args.resume is not None:
+        # Anything else given would be silently replaced by the saved arguments: refuse it instead.
+        defaults = args_class()
+        given = [f"--{f.name.replace('_', '-')}" for f in dataclasses.fields(args_class)
+                 if f.name not in ("resume", "epochs", "quiet") and getattr(args, f.name) != getattr(defaults, f.name)]
+        if given:
+            raise ArgumentError(f"--resume continues a run with its saved arguments: only --epochs and --quiet may "
+                                f"come with it (got {', '.join(given)})")
         checkpoint = load_checkpoint(args.resume, script)
         saved = args_class(**checkpoint["args"])
         args = dataclasses.replace(saved, resume=args.resume, quiet=args.quiet,
                                    epochs=saved.epochs if args.epochs is None else args.epochs)
+    # numpy, sklearn and gymnasium all take seeds in [0, 2**32): refuse others before anything is written.
+    if not 0 <= args.seed < 2**32:
+        raise ArgumentError(f"--seed must be in [0, 2**32 - 1], got {args.seed}")
     return args, validate(args), checkpoint
 
 

@@ -256,3 +256,34 @@ def test_report_variants_against_ppo_by_hand(tmp_path):
         assert row in text, row
     # By hand: mean 83, s^2 7 against mean 110, s^2 100 -> t = 27 / sqrt(7/3 + 100/3) = 4.52.
     assert "| `aux_only` | 3 | 83.0 ± 2.6 | 24.5% | +4.5 |" in text
+
+
+def test_bad_flags_are_refused_before_anything_is_written(tmp_path, capsys):
+    """The training scripts' own parsers check every command to start: one line, exit 2, no root."""
+    root = tmp_path / "runs"
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    base = ["--algos", "pspo", "--envs", "CartPole-v1", "--seeds", "1", "--root", str(root)]
+    for extra, message in ((["--steps-per-epoch", "100"], "must divide --steps-per-epoch (100)"),
+                           (["--flags", "--bogus"], "Unrecognized options: --bogus"),
+                           (["--variant", "--epsilon 2"], "--epsilon must be in [0, 1]"),
+                           (["--seeds", "-1"], "seeds must be in [0, 2**32 - 1]")):
+        assert rg.main([*base, *extra]) == 2, extra
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and err.startswith("error: "), (extra, err)
+        assert not root.exists(), extra
+    assert rg.main(["--algos", "pspo", "--envs", "CartPole-v1", "--root", str(a_file / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --root") and "is not writable" in err
+    # Good commands pass the same check and write nothing either.
+    rg.check_commands(rg.plan(algos=["pspo", "vpg"], envs=["CartPole-v1", "InvertedPendulum-v2"], seeds=[1, 2]),
+                      str(root))
+    assert not root.exists()
+
+
+def test_report_refuses_an_unwritable_out_before_reading_runs(tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert report.main(["--root", str(tmp_path), "--out", str(a_file / "README.md")]) == 2
+    assert capsys.readouterr().err.startswith("error: --out")
+    assert report.main(["--root", str(tmp_path), "--out", str(tmp_path)]) == 2  # a directory, not a file

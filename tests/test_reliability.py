@@ -214,12 +214,15 @@ def _bad_inputs(script, tmp_path):
         (["--epochs", "0"], "--epochs"),
         (["--steps-per-epoch", "-5"], "--steps-per-epoch"),
         (["--seed", "x"], None),  # tyro's own message
+        (["--seed", "-1"], "--seed"),  # numpy, sklearn and gymnasium would fail on it after the run dir exists
+        (["--seed", str(2**32)], "--seed"),
         (["--env-id", "NoSuchEnv-v9"], "supported"),
         (["--env-id", other_env], "use "),
         (["--resume", str(tmp_path / "missing")], "not a directory"),
         (["--resume", str(not_a_run)], "checkpoint"),
         (["--resume", str(foreign)], "some_other_script"),
         (["--resume", str(garbage)], "cannot read"),
+        (["--resume", str(not_a_run), "--seed", "7"], "only --epochs and --quiet"),  # would be ignored silently
         (["--output-dir", str(a_file / "sub")], "not writable"),
     ]
 
