@@ -29,7 +29,7 @@ import sys
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import Optional
+from typing import Annotated, Optional
 
 import flax.linen as nn
 import jax
@@ -40,8 +40,9 @@ from flax import serialization
 from flax.training.train_state import TrainState
 
 from shield import AdaptiveShield, UnknownEnvError, forest_predict, make_vector_env, resolve_env, step_outcome
-from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError, NonFiniteError, Run,
-                         TimedJit, check_finite, check_output_dir, cli_main, progress, require, to_host)
+from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
+                         NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, progress, require,
+                         to_host)
 
 
 @dataclass
@@ -50,18 +51,18 @@ class Args:
     """environment: the paper's ids (InvertedPendulum-v2, LunarLanderContinuous-v2) or their gymnasium 1.x successors"""
     seed: int = 1
     """seed of the networks, the envs and the shield"""
-    epochs: Optional[int] = None
+    epochs: Annotated[Optional[int], DESCRIBED] = None
     """training epochs (default: the Table 2 budget, InvertedPendulum 100, LunarLanderContinuous 200)"""
     steps_per_epoch: int = 4000
     """env steps per epoch over all envs: the size of the exploration buffer EB"""
     num_envs: int = 16
     """parallel envs (SyncVectorEnv); must divide --steps-per-epoch. One jitted call per step serves them
     all, so more envs amortise its dispatch cost (16: 250 steps per env and epoch)"""
-    epsilon: Optional[float] = None
+    epsilon: Annotated[Optional[float], DESCRIBED] = None
     """shield threshold: an action is allowed iff P(unsafe) <= epsilon (default: Table 1)"""
-    penalty: Optional[float] = None
+    penalty: Annotated[Optional[float], DESCRIBED] = None
     """reward that replaces the env's on a violation, and the return of unsafe-buffer samples (default: Table 1)"""
-    n_ss_update: Optional[int] = None
+    n_ss_update: Annotated[Optional[int], DESCRIBED] = None
     """refit the shield every this many finished episodes (default: Table 1)"""
     n_max_samp: int = 10
     """candidate actions drawn per step; the first the shield allows is executed (L6-15)"""
@@ -109,7 +110,7 @@ class Args:
     # Shield
     shield_trees: int = 50
     """trees in the random forest"""
-    shield_max_depth: Optional[int] = None
+    shield_max_depth: Annotated[Optional[int], DESCRIBED] = None
     """maximum tree depth (default: unlimited, as sklearn)"""
     shield_memory: int = 20_000
     """safe samples kept in the shield's reservoir (every unsafe sample is kept)"""
@@ -127,14 +128,15 @@ class Args:
     """log to wandb (respects WANDB_MODE, e.g. offline)"""
     wandb_project_name: str = "pspo-jax"
     """wandb project"""
-    wandb_entity: Optional[str] = None
+    wandb_entity: Annotated[Optional[str], DESCRIBED] = None
     """wandb entity (team)"""
     quiet: bool = False
     """no progress bar"""
     checkpoint_every: int = 10
     """save a checkpoint every this many epochs (always at the end and on Ctrl-C / SIGTERM); 0: only then"""
-    resume: Optional[str] = None
-    """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend it)"""
+    resume: Annotated[Optional[str], DESCRIBED] = None
+    """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend
+    it, --quiet silence it; other flags are refused)"""
 
 
 def validate(args: Args):

@@ -33,6 +33,17 @@ class ArgumentError(Exception):
     pass
 
 
+def _described_default():
+    import tyro
+
+    return tyro.conf.arg(help_behavior_hint="")
+
+
+# For an Args field whose None default its docstring explains ("default: Table 1"): tyro would add
+# "(default: None)" after it in --help. Use as `epochs: Annotated[Optional[int], DESCRIBED] = None`.
+DESCRIBED = _described_default()
+
+
 def fail(message: str, code: int = 2):
     """Bad input: one clear line on stderr and a non-zero exit, no traceback."""
     print(f"error: {message}", file=sys.stderr)

@@ -235,7 +235,7 @@ def test_bad_input_table(tmp_path, script):
     for flags, message in _bad_inputs(script, tmp_path):
         if message is None:
             continue
-        extra = [] if "--output-dir" in flags else ["--output-dir", str(out)]
+        extra = [] if "--output-dir" in flags or "--resume" in flags else ["--output-dir", str(out)]
         with pytest.raises(ArgumentError) as err:
             parse(module.Args, script[:-3], module.validate, [*flags, *extra])
         assert message in str(err.value), (flags, str(err.value))
@@ -256,3 +256,15 @@ def test_bad_input_from_the_shell_is_one_line(tmp_path, script):
             lines = [l for l in proc.stderr.splitlines() if l.strip()]
             assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
         assert not out.exists()
+
+
+@pytest.mark.parametrize("script", sorted(SCRIPTS))
+def test_help_says_what_a_none_default_means_once(script, capsys):
+    """Fields defaulting to None explain the default in their docstring; tyro's "(default: None)" is left out."""
+    import tyro
+
+    with pytest.raises(SystemExit):
+        tyro.cli(load_script(script).Args, args=["--help"])
+    text = capsys.readouterr().out
+    assert "--epochs" in text and "Table 2 budget" in text
+    assert "(default: None)" not in text and "(default: 4000)" in text
