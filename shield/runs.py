@@ -16,6 +16,8 @@ import signal
 import sys
 import time
 
+import tyro
+
 # The metric vocabulary: every script writes these columns, with these names, to metrics.csv and
 # wandb, so a report can overlay PSPO and the baselines by name. Scripts append their own.
 BASE_COLUMNS = [
@@ -33,15 +35,9 @@ class ArgumentError(Exception):
     pass
 
 
-def _described_default():
-    import tyro
-
-    return tyro.conf.arg(help_behavior_hint="")
-
-
 # For an Args field whose None default its docstring explains ("default: Table 1"): tyro would add
 # "(default: None)" after it in --help. Use as `epochs: Annotated[Optional[int], DESCRIBED] = None`.
-DESCRIBED = _described_default()
+DESCRIBED = tyro.conf.arg(help_behavior_hint="")
 
 
 def fail(message: str, code: int = 2):
