@@ -4,7 +4,8 @@ Run by hand, never part of the tests:
 
     .venv/bin/python benchmarks/speed.py                        # all four envs, 4 measured epochs
     .venv/bin/python benchmarks/speed.py --envs CartPole-v1 --quick  # a smoke test (1 measured epoch)
-    .venv/bin/python benchmarks/speed.py --run-dir runs/<a Table 2 run> --run-dir ...  # + fit share
+    .venv/bin/python benchmarks/speed.py --table2-runs          # + the fit share of whole runs made here
+    .venv/bin/python benchmarks/speed.py --run-dir runs/<a Table 2 run> --run-dir ...  # + fit share of those
 
 It prints a markdown report and writes it to --out (default benchmarks/SPEED.md):
 
@@ -22,13 +23,15 @@ It prints a markdown report and writes it to --out (default benchmarks/SPEED.md)
    (an AdaptiveShield with the scripts' default trees and memory, fitted on random-action data
    that fills the memory cap), at the batch the scripts query, answers compared;
 4. shield refit: seconds per fit at the memory cap and with smaller safe reservoirs
-   (--fit-memories), and (with --run-dir) the share of a run's wall time spent fitting;
+   (--fit-memories), and the share of a whole run's wall time spent fitting: of runs it makes itself
+   (--table2-runs: PSPO with its defaults at the Table 2 budget on each env whose shield blocks) or of
+   existing ones (--run-dir);
 5. the paper's full CartPole experiment, the user's command `python pspo_discrete.py` (100 epochs x
    4000 steps, evaluation and checkpoints as by default), process wall time from start to exit:
    first with an empty JAX compilation cache, then again with the cache that run filled
    (--no-full-run skips it);
 
-then checks the issue's targets (met / missed). Timings on a shared machine are inflated: the
+then checks the issue's targets (met / missed; for a missed one, where the measured time went). Timings on a shared machine are inflated: the
 header records the load average before and after.
 """
 
@@ -158,16 +161,19 @@ def variants(spec) -> list[tuple[str, str, tuple[str, ...]]]:
     return out
 
 
+def run_dir_context(keep_dir: str | None, prefix: str):
+    """A fresh run directory: temporary (removed afterwards), or kept under `keep_dir`."""
+    if keep_dir is None:
+        return tempfile.TemporaryDirectory(prefix=f"pspo_{prefix}_")
+    os.makedirs(keep_dir, exist_ok=True)
+    return contextlib.nullcontext(tempfile.mkdtemp(prefix=f"{prefix}_", dir=keep_dir))
+
+
 def run_script(script: str, env_arg: str, flags: tuple[str, ...], epochs: int, measured: int, timeout: float,
                keep_dir: str | None = None) -> dict:
     """Run one training script for `epochs` epochs and summarise the last `measured` rows of its metrics.csv.
     The run directory goes to a temporary folder, or under `keep_dir` when given."""
-    if keep_dir is not None:
-        os.makedirs(keep_dir, exist_ok=True)
-        where = contextlib.nullcontext(tempfile.mkdtemp(prefix="run_", dir=keep_dir))
-    else:
-        where = tempfile.TemporaryDirectory(prefix="pspo_speed_")
-    with where as out_dir:
+    with run_dir_context(keep_dir, "run") as out_dir:
         cmd = [sys.executable, script, "--env-id", env_arg, "--epochs", str(epochs), *COMMON_FLAGS,
                "--output-dir", out_dir, *flags]
         shown = shlex.join(["python", script, "--env-id", env_arg, "--epochs", str(epochs), *COMMON_FLAGS, *flags])
@@ -342,6 +348,7 @@ def fit_share(run_dir: str) -> list[dict]:
                 continue
             fit = sum(float(r["shield_fit_seconds"] or 0.0) for r in rows)
             wall = float(rows[-1]["wall_time"])
+            fits = int(float(rows[-1].get("shield_fits") or 0))
             flags = [("no shield" if config.get("shield") is False else None),
                      ("no aux" if config.get("aux") is False else None)]
             env = config.get("gym_id") or config.get("env_id", "?")
@@ -358,7 +365,7 @@ def fit_share(run_dir: str) -> list[dict]:
             table2 = (budget is not None and len(rows) == budget and config.get("steps_per_epoch", 4000) == 4000)
             out.append({"path": d, "env": env, "table2": table2, "table2_budget": budget,
                         "epochs": len(rows), "budget": config.get("epochs"), "epsilon": config.get("epsilon"),
-                        "flags": ", ".join(f for f in flags if f), "fit_s": fit, "wall_s": wall,
+                        "flags": ", ".join(f for f in flags if f), "fit_s": fit, "wall_s": wall, "fits": fits,
                         "share": fit / wall if wall > 0 else None})
         except (OSError, ValueError, KeyError) as e:
             out.append({"path": d, "error": f"{type(e).__name__}: {e}"})
@@ -372,6 +379,55 @@ def free_policy_bound(limit_sps, update_s, steps_per_epoch):
     if not (limit_sps and update_s is not None and steps_per_epoch):
         return None
     return steps_per_epoch / (steps_per_epoch / limit_sps + update_s)
+
+
+def table2_runs(env_specs, timeout: float, keep_dir: str | None = None) -> list[dict]:
+    """PSPO with its defaults (Table 2 budget, seed 1) to the end, one env at a time, on each env whose
+    Table 1 epsilon lets the shield block: the share of a whole run's wall time spent fitting, measured
+    on this machine with nothing else of the benchmark running beside it."""
+    out = []
+    for env, spec in env_specs:
+        if spec.epsilon >= 1.0:
+            continue  # the shield never blocks, the scripts never refit
+        script = script_for(spec)
+        shown = shlex.join(["python", script, "--env-id", env, "--seed", "1", "--quiet"])
+        log(f"{env}: whole Table 2 run for the fit share: {shown}")
+        with run_dir_context(keep_dir, "table2") as out_dir:
+            cmd = [sys.executable, script, "--env-id", env, "--seed", "1", "--quiet", "--output-dir", out_dir]
+            try:
+                proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+                rc, err = proc.returncode, proc.stderr
+            except subprocess.TimeoutExpired:
+                rc, err = f"timeout after {timeout:.0f} s", ""
+            if rc != 0:
+                last = [line for line in (err or "").strip().splitlines() if line.strip()][-1:] or [""]
+                out.append({"path": f"`{shown}`", "error": f"rc={rc}; {last[0][:200]}"})
+                continue
+            for share in fit_share(out_dir):
+                share["path"] = f"`{shown}` (this benchmark)"
+                out.append(share)
+    return out
+
+
+def cpu_description() -> str:
+    """The CPU as /proc/cpuinfo names it (model name, family/model/stepping, MHz): hosts of one
+    machine class differ, and the per-step Python cost with them."""
+    fields = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if not line.strip():
+                    break  # the first processor is enough
+                key, _, value = line.partition(":")
+                fields[key.strip()] = value.strip()
+    except OSError:
+        return platform.processor() or platform.machine()
+    parts = [fields.get("model name", platform.processor() or platform.machine())]
+    if "model" in fields:
+        parts.append(f"family {fields.get('cpu family', '?')} model {fields['model']} stepping {fields.get('stepping', '?')}")
+    if "cpu MHz" in fields:
+        parts.append(f"{float(fields['cpu MHz']):.0f} MHz")
+    return ", ".join(parts)
 
 
 def verdict(ok) -> str:
@@ -515,17 +571,17 @@ def build_report(ctx: dict) -> str:
     add("Share of a run's wall time spent fitting, sum(shield_fit_seconds) / last wall_time of metrics.csv:")
     add("")
     if not ctx["shares"]:
-        add("n/a (pass --run-dir)")
+        add("n/a (pass --run-dir or --table2-runs)")
     else:
-        add("| run | env | epochs (budget) | epsilon | flags | fit s | wall s | share |")
-        add("|---|---|---:|---:|---|---:|---:|---:|")
+        add("| run | env | epochs (budget) | epsilon | flags | fits | fit s | wall s | share |")
+        add("|---|---|---:|---:|---|---:|---:|---:|---:|")
         for s in ctx["shares"]:
             if "error" in s:
-                add(f"| {s['path']} | failed: {s['error']} | | | | | | |")
+                add(f"| {s['path']} | failed: {s['error']} | | | | | | | |")
                 continue
             note = "" if s["table2"] else f", not a Table 2 run ({s['table2_budget']} epochs x 4000 steps)"
             add(f"| {s['path']} | {s['env']} | {s['epochs']} ({s['budget']}){note} | {s['epsilon']} | "
-                f"{s['flags']} | {s['fit_s']:.1f} | {s['wall_s']:.1f} | {fmt(s['share'], '.1%')} |")
+                f"{s['flags']} | {s['fits']} | {s['fit_s']:.1f} | {s['wall_s']:.1f} | {fmt(s['share'], '.1%')} |")
     add("")
 
     if ctx.get("full"):
@@ -543,17 +599,38 @@ def build_report(ctx: dict) -> str:
         add("")
     add("## Targets (issue 7)")
     add("")
-    add('Why the missed targets miss (refits above all; "refits taken out" is the same run\'s sps with the fit seconds removed), what was done and what is left for a decision: README.md, section Performance.')
+    add('For a missed target, the last column says where the measured time went ("refits taken out" is the '
+        "same run's sps with the fit seconds removed). What was done, and what is left for a decision because "
+        "it would change results: README.md, section Performance.")
     add("")
-    add("| target | measured | verdict |")
-    add("|---|---|---|")
-    for name, measured, ok in targets(ctx):
-        add(f"| {name} | {measured} | {verdict(ok)} |")
+    add("| target | measured | verdict | where the time goes (missed targets) |")
+    add("|---|---|---|---|")
+    for name, measured, ok, why in targets(ctx):
+        add(f"| {name} | {measured} | {verdict(ok)} | {why if ok is False else ''} |")
     add("")
     return "\n".join(L)
 
 
-def targets(ctx: dict) -> list[tuple[str, str, object]]:
+def pspo_gap(r: dict, key: str) -> str:
+    """Where a PSPO run's time goes beyond the PPO ablation's, from the same measured epochs: the
+    refits, the update (aux and distillation phases) and the collection without refits (the shield
+    query and the candidates it blocks)."""
+    run, ppo = r["runs"].get(key, {}), r["runs"].get("ppo", {})
+    if not run.get("sps") or not run.get("steps_per_epoch"):
+        return ""
+    epoch_s = run["steps_per_epoch"] / run["sps"]
+    fit_s = run.get("fit_measured_s", 0.0) / max(run.get("measured", 1), 1)
+    parts = [f"refits {fit_s:.2f} s of its {epoch_s:.2f} s epoch"]
+    if ppo.get("update_s") is not None and run.get("update_s") is not None:
+        parts.append(f"update {run['update_s']:.2f} s vs PPO's {ppo['update_s']:.2f} s (aux + distillation)")
+    if run.get("collect_sps_no_fit") and ppo.get("collect_sps"):
+        parts.append(f"collection without refits {fmt(run['collect_sps_no_fit'])} vs PPO's "
+                     f"{fmt(ppo['collect_sps'])} steps/s (shield query, blocked candidates)")
+    return "; ".join(parts)
+
+
+def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
+    """(target, measured, met?, why): `why` says, for a missed target, where the measured time went."""
     out = []
     envs = ctx["envs"]
     sps = lambda r, k: r["runs"].get(k, {}).get("sps")
@@ -567,36 +644,36 @@ def targets(ctx: dict) -> list[tuple[str, str, object]]:
             p = sps(r, key)
             ratio = p / ppo if p and ppo else None
             no_fit = r["runs"][key].get("sps_no_fit")
-            why = (f" (refits taken out: {fmt(no_fit / ppo, '.0%')})"
-                   if no_fit and ppo and ratio is not None and ratio < TARGET_PSPO_OVER_PPO else "")
+            note = (f" (refits taken out: {fmt(no_fit / ppo, '.0%')})"
+                    if no_fit and ppo and ratio is not None and ratio < TARGET_PSPO_OVER_PPO else "")
             active = "pspo_eps" if "pspo_eps" in r["runs"] else "pspo"  # the run whose shield blocks
             if key == active and sps(r, "pspo_mem") and ppo and ratio is not None and ratio < TARGET_PSPO_OVER_PPO:
-                why += f" (with --shield-memory {SMALL_MEMORY}: {fmt(sps(r, 'pspo_mem') / ppo, '.0%')})"
+                note += f" (with --shield-memory {SMALL_MEMORY}: {fmt(sps(r, 'pspo_mem') / ppo, '.0%')})"
             out.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
-                        f"{fmt(p)} / {fmt(ppo)} = {fmt(ratio, '.0%')}{why}",
-                        None if ratio is None else ratio >= TARGET_PSPO_OVER_PPO))
+                        f"{fmt(p)} / {fmt(ppo)} = {fmt(ratio, '.0%')}{note}",
+                        None if ratio is None else ratio >= TARGET_PSPO_OVER_PPO, pspo_gap(r, key)))
     for env, r in envs.items():
         gym_id = r["gym_id"]
         if gym_id.startswith("CartPole"):
             ppo = r["runs"].get("ppo", {})
             bound = free_policy_bound(r["limit"]["sps"], ppo.get("update_s"), ppo.get("steps_per_epoch"))
-            why = (f" (with free action selection at most {fmt(bound)}: the random-action limit, then the "
-                   f"{fmt(ppo.get('update_s'), '.2f')} s update)" if bound else "")
-            out.append((f"{env}: PPO ablation >= {TARGET_CARTPOLE_PPO_SPS:,} sps", fmt(sps(r, "ppo")) + why,
-                        None if sps(r, "ppo") is None else sps(r, "ppo") >= TARGET_CARTPOLE_PPO_SPS))
+            why = (f"with free action selection at most {fmt(bound)}: the epoch's env steps at the random-action "
+                   f"limit, then the {fmt(ppo.get('update_s'), '.2f')} s update" if bound else "")
+            out.append((f"{env}: PPO ablation >= {TARGET_CARTPOLE_PPO_SPS:,} sps", fmt(sps(r, "ppo")),
+                        None if sps(r, "ppo") is None else sps(r, "ppo") >= TARGET_CARTPOLE_PPO_SPS, why))
             for key in ("pspo", "pspo_eps"):
                 if key in r["runs"]:
                     label = next(lbl for k, lbl, _ in r["variants"] if k == key)
                     p = sps(r, key)
                     out.append((f"{env}: {label} >= {TARGET_CARTPOLE_PSPO_SPS:,} sps", fmt(p),
-                                None if p is None else p >= TARGET_CARTPOLE_PSPO_SPS))
+                                None if p is None else p >= TARGET_CARTPOLE_PSPO_SPS, pspo_gap(r, key)))
         if gym_id.startswith("LunarLanderContinuous"):
             for key in ("pspo", "pspo_eps"):
                 if key in r["runs"]:
                     label = next(lbl for k, lbl, _ in r["variants"] if k == key)
                     p = sps(r, key)
                     out.append((f"{env}: {label} >= {TARGET_LLC_PSPO_SPS:,} sps", fmt(p),
-                                None if p is None else p >= TARGET_LLC_PSPO_SPS))
+                                None if p is None else p >= TARGET_LLC_PSPO_SPS, pspo_gap(r, key)))
     for env, r in envs.items():
         if r["gym_id"] not in COLLECT_TARGET_ENVS:
             continue
@@ -606,32 +683,43 @@ def targets(ctx: dict) -> list[tuple[str, str, object]]:
                 continue
             label = next(lbl for k, lbl, _ in r["variants"] if k == key)
             c = r["runs"][key].get("collect_sps")
+            c_no_fit = r["runs"][key].get("collect_sps_no_fit")
             share = c / lim if c and lim else None
+            why = (f"the refits happen inside collection: without them {fmt(c_no_fit)} steps/s "
+                   f"({fmt(c_no_fit / lim, '.0%')} of the limit)" if c_no_fit and lim else "")
             out.append((f"{env}: {label} collection >= {TARGET_COLLECT_OVER_LIMIT:.0%} of the random-action limit",
                         f"{fmt(c)} / {fmt(lim)} = {fmt(share, '.0%')}",
-                        None if share is None else share >= TARGET_COLLECT_OVER_LIMIT))
+                        None if share is None else share >= TARGET_COLLECT_OVER_LIMIT, why))
     shares = [s for s in ctx["shares"] if "error" not in s and s.get("share") is not None]
     if not shares:
         out.append((f"shield fitting <= {TARGET_FIT_SHARE:.0%} of a Table 2 run's wall time",
-                    "n/a (pass --run-dir)", None))
+                    "n/a (pass --run-dir or --table2-runs)", None, ""))
     by_env = {}
     for sh in shares:
-        by_env.setdefault((sh["env"], sh["table2"], sh["flags"]), []).append(sh["share"])
-    for (env, table2, flags), vals in by_env.items():
+        by_env.setdefault((sh["env"], sh["table2"], sh["flags"]), []).append(sh)
+    for (env, table2, flags), runs in by_env.items():
+        vals = [sh["share"] for sh in runs]
         note = "" if table2 else "; NOT Table 2 runs"
         what = f"{env} ({flags})" if flags else env
+        fits = [sh["fits"] for sh in runs if sh.get("fits")]
+        why = ""
+        if fits:
+            per_fit = sum(sh["fit_s"] for sh in runs if sh.get("fits")) / sum(fits)
+            why = (f"{median(fits):.0f} fits a run (median), {per_fit:.2f} s each: sklearn's fit of the whole "
+                   f"memory, every N_ss_update episodes while failures arrive; only a smaller memory, fewer "
+                   f"trees or fewer refits make it cheaper, and each changes the forest")
         out.append((f"{what}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the run's wall time",
                     f"median {median(vals):.1%}, {min(vals):.1%}-{max(vals):.1%} over {len(vals)} run(s){note}",
-                    max(vals) <= TARGET_FIT_SHARE))
+                    max(vals) <= TARGET_FIT_SHARE, why))
     for f in ctx.get("full") or []:
         ok = f["rc"] == 0 and f["epochs"] == 100
         out.append((f"`python pspo_discrete.py` (CartPole, 100 x 4000) under {TARGET_FULL_CARTPOLE_S:.0f} s, {f['label']}",
                     f"{f['process_s']:.1f} s" + ("" if ok else f" (exit {f['rc']}, {f['epochs']} epochs)"),
-                    ok and f["process_s"] < TARGET_FULL_CARTPOLE_S))
+                    ok and f["process_s"] < TARGET_FULL_CARTPOLE_S, ""))
     for env, r in envs.items():
         for q in r["shield"]["queries"]:
             out.append((f"{env}: compiled query >= {TARGET_QUERY_SPEEDUP:.0f}x faster than predict_proba, {q['batch']}",
-                        f"{q['speedup']:.1f}x", q["speedup"] >= TARGET_QUERY_SPEEDUP))
+                        f"{q['speedup']:.1f}x", q["speedup"] >= TARGET_QUERY_SPEEDUP, ""))
     return out
 
 
@@ -645,6 +733,9 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default=os.path.join("benchmarks", "SPEED.md"), help="markdown file to write")
     parser.add_argument("--run-dir", action="append", default=[], metavar="DIR",
                         help="a PSPO run directory (or a folder above run directories) for the fit share; repeatable")
+    parser.add_argument("--table2-runs", action="store_true",
+                        help="run PSPO (defaults, seed 1) for its whole Table 2 budget on each env whose shield "
+                             "blocks (InvertedPendulum, LunarLander: ~5-10 minutes) and report its fit share")
     parser.add_argument("--no-full-run", action="store_true",
                         help="skip section 5 (the full CartPole run, twice: ~2 minutes)")
     parser.add_argument("--quick", action="store_true", help="smoke test: 1 measured epoch, fewer repeats")
@@ -680,7 +771,7 @@ def main(argv=None) -> None:
     ctx = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
            "command": shlex.join([os.path.relpath(sys.executable, os.getcwd())
                                   if sys.executable.startswith(os.getcwd()) else sys.executable, *sys.argv]),
-           "platform": f"{platform.platform()}, {platform.processor() or platform.machine()}",
+           "platform": f"{platform.platform()}, {platform.machine()}, {cpu_description()}",
            "cpus": os.cpu_count(), "backend": jax.default_backend(),
            "load_before": ", ".join(f"{x:.2f}" for x in os.getloadavg()),
            "versions": package_versions(), "measured": args.measured_epochs, "fit_repeats": args.fit_repeats,
@@ -706,7 +797,8 @@ def main(argv=None) -> None:
         r["shield"] = bench_shield(spec, defaults, args.seed, args.fit_repeats, reps, sk_reps, args.fit_memories)
         ctx["envs"][env] = r
 
-    ctx["shares"] = [s for d in args.run_dir for s in fit_share(d)]
+    ctx["shares"] = table2_runs(env_specs, args.timeout, args.keep_runs) if args.table2_runs else []
+    ctx["shares"] += [s for d in args.run_dir for s in fit_share(d)]
     if not args.no_full_run:
         log("full CartPole run: python pspo_discrete.py (empty, then warm compilation cache)")
         ctx["full"] = full_cartpole(args.timeout)

@@ -4,6 +4,7 @@ the fit-share grouping by shield flags. The timings themselves are never asserte
 import csv
 import json
 import os
+import pathlib
 import sys
 
 import numpy as np
@@ -36,15 +37,16 @@ def test_smaller_memory_keeps_every_unsafe_row_and_leaves_the_original_alone():
     assert shield.n_safe == 50 and np.array_equal(x_after, x_before)
 
 
-def _run(tmp_path, name, config, fit_per_epoch, epochs, wall_per_epoch=10.0):
+def _run(tmp_path, name, config, fit_per_epoch, epochs, wall_per_epoch=10.0, fits=60):
     d = tmp_path / name
     d.mkdir()
     (d / "config.json").write_text(json.dumps(config))
     with open(d / "metrics.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["epoch", "shield_fit_seconds", "wall_time"])
+        w = csv.DictWriter(f, fieldnames=["epoch", "shield_fit_seconds", "shield_fits", "wall_time"])
         w.writeheader()
         for e in range(1, epochs + 1):
-            w.writerow({"epoch": e, "shield_fit_seconds": fit_per_epoch, "wall_time": wall_per_epoch * e})
+            w.writerow({"epoch": e, "shield_fit_seconds": fit_per_epoch, "shield_fits": round(fits * e / epochs),
+                        "wall_time": wall_per_epoch * e})
     return str(d)
 
 
@@ -56,9 +58,12 @@ def test_fit_share_targets_keep_non_default_memory_apart(tmp_path):
     assert [s["flags"] for s in shares] == ["", "--shield-memory 5000"]
     assert all(s["table2"] for s in shares)
     np.testing.assert_allclose([s["share"] for s in shares], [0.3, 0.05])
-    rows = {name: ok for name, _, ok in speed.targets({"envs": {}, "shares": shares, "full": []})}
-    assert rows["LunarLander-v3: shield fitting <= 10% of the run's wall time"] is False
-    assert rows["LunarLander-v3 (--shield-memory 5000): shield fitting <= 10% of the run's wall time"] is True
+    rows = {name: (ok, why) for name, _, ok, why in speed.targets({"envs": {}, "shares": shares, "full": []})}
+    assert rows["LunarLander-v3: shield fitting <= 10% of the run's wall time"][0] is False
+    assert rows["LunarLander-v3 (--shield-memory 5000): shield fitting <= 10% of the run's wall time"][0] is True
+    # The why of the missed one: its fits a run and seconds per fit, from the last row's shield_fits.
+    assert rows["LunarLander-v3: shield fitting <= 10% of the run's wall time"][1].startswith(
+        "60 fits a run (median), 10.00 s each")
 
 
 def test_free_policy_bound_is_env_steps_at_the_limit_then_the_update():
@@ -67,7 +72,47 @@ def test_free_policy_bound_is_env_steps_at_the_limit_then_the_update():
     assert speed.free_policy_bound(None, 0.1, 4000) is None
     env = {"gym_id": "CartPole-v1", "limit": {"sps": 40_000}, "variants": [],
            "runs": {"ppo": {"sps": 12_000, "update_s": 0.1, "steps_per_epoch": 4000}}, "shield": {"queries": []}}
-    rows = {name: (measured, ok) for name, measured, ok in speed.targets({"envs": {"CartPole-v1": env}, "shares": [],
-                                                                          "full": []})}
-    measured, ok = rows["CartPole-v1: PPO ablation >= 15,000 sps"]
-    assert ok is False and measured.startswith("12,000") and "at most 20,000" in measured
+    rows = {name: (measured, ok, why) for name, measured, ok, why in speed.targets(
+        {"envs": {"CartPole-v1": env}, "shares": [], "full": []})}
+    measured, ok, why = rows["CartPole-v1: PPO ablation >= 15,000 sps"]
+    assert ok is False and measured == "12,000" and "at most 20,000" in why
+
+
+def test_pspo_gap_splits_the_epoch_into_refits_update_and_collection():
+    # PSPO: 4000 steps at 2,000 sps = a 2 s epoch, 0.8 s of refits over 2 measured epochs = 0.4 s each.
+    runs = {"pspo": {"sps": 2000, "steps_per_epoch": 4000, "fit_measured_s": 0.8, "measured": 2, "update_s": 0.3,
+                     "collect_sps_no_fit": 5000, "sps_no_fit": 2500},
+            "ppo": {"sps": 8000, "steps_per_epoch": 4000, "update_s": 0.1, "collect_sps": 10000}}
+    env = {"gym_id": "LunarLander-v3", "limit": {"sps": 20000}, "runs": runs, "shield": {"queries": []},
+           "variants": [("pspo", "PSPO (defaults)", ()), ("ppo", "PPO", ())]}
+    rows = {name: (measured, ok, why) for name, measured, ok, why in speed.targets(
+        {"envs": {"LunarLander-v2": env}, "shares": [], "full": []})}
+    measured, ok, why = rows["LunarLander-v2: PSPO (defaults) sps >= 70% of the PPO ablation's"]
+    assert ok is False and measured == "2,000 / 8,000 = 25% (refits taken out: 31%)"
+    assert why == ("refits 0.40 s of its 2.00 s epoch; update 0.30 s vs PPO's 0.10 s (aux + distillation); "
+                   "collection without refits 5,000 vs PPO's 10,000 steps/s (shield query, blocked candidates)")
+
+
+def test_table2_runs_run_only_envs_whose_shield_blocks_and_label_rows_with_the_command(monkeypatch):
+    from shield import resolve_env
+    calls = []
+
+    def fake_run(cmd, **kwargs):  # a finished "run": 100 epochs, 1 s of fitting in each 10 s epoch
+        calls.append(cmd)
+        _run(pathlib.Path(cmd[cmd.index("--output-dir") + 1]), "run",
+             {"gym_id": "InvertedPendulum-v5", "epochs": 100, "steps_per_epoch": 4000, "epsilon": 0.9}, 1.0, 100, fits=9)
+        return type("R", (), {"returncode": 0, "stderr": ""})()
+
+    monkeypatch.setattr(speed.subprocess, "run", fake_run)
+    specs = [(env, resolve_env(env, verbose=False)) for env in ("CartPole-v1", "InvertedPendulum-v2")]
+    shares = speed.table2_runs(specs, timeout=10)
+    assert len(calls) == 1 and calls[0][1:4] == ["pspo_continuous.py", "--env-id", "InvertedPendulum-v2"]
+    (share,) = shares
+    assert share["path"] == "`python pspo_continuous.py --env-id InvertedPendulum-v2 --seed 1 --quiet` (this benchmark)"
+    assert share["table2"] and share["fits"] == 9
+    np.testing.assert_allclose(share["share"], 0.1)
+
+    monkeypatch.setattr(speed.subprocess, "run",
+                        lambda cmd, **kw: type("R", (), {"returncode": 2, "stderr": "error: bad\n"})())
+    (failed,) = speed.table2_runs(specs, timeout=10)
+    assert failed["error"] == "rc=2; error: bad"
