@@ -11,6 +11,7 @@ reports only what is there:
     the paper's numbers;
   * PSPO against PPO (BASE1) per environment: the failure reduction against the paper's margin,
     and whether PSPO's final return is within 5% of PPO's or better, stated as pass / falls short;
+  * PSPO against every baseline (PPO, SAC, VPG): fewer failures or not, return not worse or not;
   * every cell's final average return (mean `episodic_return` over the last 10 epochs), its
     shield-free evaluation return and failure rate at the end (the last non-empty values);
   * figures (PNG, beside the README): cumulative failures and average return vs epoch per
@@ -154,6 +155,14 @@ def pspo_vs_ppo(pspo: dict, ppo: dict, env: str) -> dict:
     return {"reduction": reduction, "margin": margin, "fewer_failures": bool(reduction > 0),
             "meets_margin": bool(np.isfinite(margin) and reduction >= margin),
             "return_pspo": r_pspo, "return_ppo": r_ppo, "return_ok": return_ok}
+
+
+def welch_t(cell: dict, base: dict) -> float:
+    """(failed(base) - failed(cell)) / sqrt(s_base^2 / n_base + s_cell^2 / n_cell): positive = fewer
+    failures than `base`; nan with fewer than two seeds on either side."""
+    (m, sd, n), (mb, sdb, nb) = cell["failures"], base["failures"]
+    se = math.sqrt(sd ** 2 / n + sdb ** 2 / nb) if n > 1 and nb > 1 else math.nan
+    return (mb - m) / se if se and se > 0 else math.nan
 
 
 class RunInfo:
@@ -395,6 +404,39 @@ def build(root: str, out: str, command: str) -> str:
     else:
         w("No environment has finished PSPO and PPO runs yet.\n")
 
+    # Claim (1) of the paper against every baseline, not only PPO
+    base_rows = [(env, b) for env in envs for b in ("ppo", "sac", "vpg") if (env, "pspo") in stats and (env, b) in stats]
+    if base_rows:
+        w("## PSPO against every baseline\n")
+        w("The paper's claims: (1) fewer failed episodes than the baselines, (2) a return that is not worse. "
+          "Reduction = 1 − failed(PSPO) / failed(baseline), means over seeds; Welch t as in the next section "
+          "(positive: PSPO has fewer failures); return: PSPO's final return at least the baseline's minus "
+          f"{RETURN_TOLERANCE:.0%} of |the baseline's|.\n")
+        w("| environment | baseline | n (PSPO, baseline) | failed PSPO / baseline | reduction | Welch t "
+          "| final return PSPO / baseline | fewer failures | return not worse |")
+        w("|---|---|---|---|---|---|---|---|---|")
+        beaten = []
+        for env, b in base_rows:
+            ps, bs = stats[(env, "pspo")], stats[(env, b)]
+            t = welch_t(ps, bs)
+            fewer = ps["failures"][0] < bs["failures"][0]
+            r_p, r_b = ps["final_return"][0], bs["final_return"][0]
+            ret_ok = bool(np.isfinite(r_p) and np.isfinite(r_b) and r_p >= r_b - RETURN_TOLERANCE * abs(r_b))
+            if not fewer and not ret_ok:
+                beaten.append((env, b, ps, bs))
+            w(f"| {env} | {LABELS[b]} | {ps['failures'][2]}, {bs['failures'][2]} | {fmt(ps['failures'][0])} / "
+              f"{fmt(bs['failures'][0])} | {pct(1 - ps['failures'][0] / bs['failures'][0])} | "
+              f"{'-' if math.isnan(t) else f'{t:+.1f}'} | {fmt(r_p)} / {fmt(r_b)} | {'yes' if fewer else 'no'} | "
+              f"{'yes' if ret_ok else 'no'} |")
+        w("")
+        for env, b, ps, bs in beaten:
+            w(f"- **{env}**: {LABELS[b]} beats PSPO on both counts: {fmt(bs['failures'][0])} failed episodes "
+              f"against PSPO's {fmt(ps['failures'][0])}, at a final return of {fmt(bs['final_return'][0])} against "
+              f"{fmt(ps['final_return'][0])}" + (f" (only {bs['failures'][2]} seed(s) of {LABELS[b]})"
+                                                 if bs["failures"][2] < 5 else "") + ".")
+        if beaten:
+            w("")
+
     # Every PSPO variant (ablations, epsilon sweep, other flags) against PPO: which part moves the failures
     variant_rows = [(env, c) for env in envs for c in cell_order({c for e, c in cells if e == env})
                     if algo_of_cell(c) in ("pspo", "shield_only", "aux_only") and (env, "ppo") in stats]
@@ -411,9 +453,8 @@ def build(root: str, out: str, command: str) -> str:
         w("|---|---|---|---|---|---|---|")
         for env, c in variant_rows:
             s, p = stats[(env, c)], stats[(env, "ppo")]
-            (m, sd, n), (mp, sdp, n_p) = s["failures"], p["failures"]
-            se = math.sqrt(sd ** 2 / n + sdp ** 2 / n_p) if n > 1 and n_p > 1 else math.nan
-            t = (mp - m) / se if se and se > 0 else math.nan
+            (m, sd, n), mp = s["failures"], p["failures"][0]
+            t = welch_t(s, p)
             w(f"| {env} | `{c}` | {n} | {fmt(m, sd)} | {pct(1 - m / mp)} | "
               f"{'-' if math.isnan(t) else f'{t:+.1f}'} | {fmt(s['final_return'][0])} ({fmt(p['final_return'][0])}) |")
         w("")

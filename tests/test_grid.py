@@ -287,3 +287,25 @@ def test_report_refuses_an_unwritable_out_before_reading_runs(tmp_path, capsys):
     assert report.main(["--root", str(tmp_path), "--out", str(a_file / "README.md")]) == 2
     assert capsys.readouterr().err.startswith("error: --out")
     assert report.main(["--root", str(tmp_path), "--out", str(tmp_path)]) == 2  # a directory, not a file
+
+
+def test_report_pspo_against_every_baseline_by_hand(tmp_path):
+    """Claim (1) against each baseline: a SAC with fewer failures and a higher return is named as beating PSPO."""
+    root = str(tmp_path / "runs")
+    jobs = {(j.cell, j.seed): j for j in rg.plan(algos=["pspo", "sac", "vpg"], envs=["LunarLanderContinuous-v2"],
+                                                 seeds=[1, 2, 3], epochs=4)}
+    failed = {"pspo": [100, 110, 120], "sac": [30, 40, 35], "vpg": [400, 420, 410]}
+    ret = {"pspo": 100.0, "sac": 250.0, "vpg": -50.0}
+    for (cell, seed), job in jobs.items():
+        rows = [{"epoch": e, "cumulative_failures": failed[cell][seed - 1] * e // 4, "cumulative_episodes": 50 * e,
+                 "episodic_return": ret[cell]} for e in range(1, 5)]
+        make_run(job.seed_dir(root), name=f"LunarLanderContinuous-v3__{cell}__{seed}__1", rows=rows)
+    text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
+    # By hand: PSPO mean 110, s^2 100; SAC mean 35, s^2 25 -> t = (35 - 110) / sqrt(100/3 + 25/3) = -11.6.
+    assert ("| LunarLanderContinuous-v2 | BASE2 (SAC) | 3, 3 | 110.0 / 35.0 | -214.3% | -11.6 | 100.0 / 250.0 "
+            "| no | no |") in text
+    # VPG: mean 410, s^2 100 -> t = 300 / sqrt(200/3) = +36.7; PSPO's return is higher.
+    assert "| LunarLanderContinuous-v2 | BASE3 (VPG) | 3, 3 | 110.0 / 410.0 | 73.2% | +36.7 | 100.0 / -50.0 | yes | yes |" in text
+    assert ("- **LunarLanderContinuous-v2**: BASE2 (SAC) beats PSPO on both counts: 35.0 failed episodes against "
+            "PSPO's 110.0, at a final return of 250.0 against 100.0 (only 3 seed(s) of BASE2 (SAC)).") in text
+    assert "BASE3 (VPG) beats" not in text
