@@ -404,7 +404,7 @@ def table2_runs(env_specs, timeout: float, keep_dir: str | None = None) -> list[
                 out.append({"path": f"`{shown}`", "error": f"rc={rc}; {last[0][:200]}"})
                 continue
             for share in fit_share(out_dir):
-                share["path"] = f"`{shown}` (this benchmark)"
+                share["path"], share["made_here"] = f"`{shown}` (this benchmark)", True
                 out.append(share)
     return out
 
@@ -621,6 +621,9 @@ def pspo_gap(r: dict, key: str) -> str:
     epoch_s = run["steps_per_epoch"] / run["sps"]
     fit_s = run.get("fit_measured_s", 0.0) / max(run.get("measured", 1), 1)
     parts = [f"refits {fit_s:.2f} s of its {epoch_s:.2f} s epoch"]
+    compile_s = run.get("compile_measured_s", 0.0) / max(run.get("measured", 1), 1)
+    if compile_s >= 0.05:  # sps leaves compiles out, the collect and update seconds below hold them
+        parts.append(f"recompiles {compile_s:.2f} s an epoch (shapes growing with the forest and the unsafe buffer)")
     if ppo.get("update_s") is not None and run.get("update_s") is not None:
         parts.append(f"update {run['update_s']:.2f} s vs PPO's {ppo['update_s']:.2f} s (aux + distillation)")
     if run.get("collect_sps_no_fit") and ppo.get("collect_sps"):
@@ -696,10 +699,10 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
                     "n/a (pass --run-dir or --table2-runs)", None, ""))
     by_env = {}
     for sh in shares:
-        by_env.setdefault((sh["env"], sh["table2"], sh["flags"]), []).append(sh)
-    for (env, table2, flags), runs in by_env.items():
+        by_env.setdefault((sh["env"], sh["table2"], sh["flags"], bool(sh.get("made_here"))), []).append(sh)
+    for (env, table2, flags, made_here), runs in by_env.items():
         vals = [sh["share"] for sh in runs]
-        note = "" if table2 else "; NOT Table 2 runs"
+        note = ("" if table2 else "; NOT Table 2 runs") + ("; this benchmark's run" if made_here else "")
         what = f"{env} ({flags})" if flags else env
         fits = [sh["fits"] for sh in runs if sh.get("fits")]
         why = ""

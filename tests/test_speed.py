@@ -91,6 +91,8 @@ def test_pspo_gap_splits_the_epoch_into_refits_update_and_collection():
     assert ok is False and measured == "2,000 / 8,000 = 25% (refits taken out: 31%)"
     assert why == ("refits 0.40 s of its 2.00 s epoch; update 0.30 s vs PPO's 0.10 s (aux + distillation); "
                    "collection without refits 5,000 vs PPO's 10,000 steps/s (shield query, blocked candidates)")
+    runs["pspo"]["compile_measured_s"] = 1.0  # 0.5 s an epoch of recompiles: named, since update_s holds them
+    assert "; recompiles 0.50 s an epoch (" in speed.pspo_gap(env, "pspo")
 
 
 def test_table2_runs_run_only_envs_whose_shield_blocks_and_label_rows_with_the_command(monkeypatch):
@@ -109,7 +111,7 @@ def test_table2_runs_run_only_envs_whose_shield_blocks_and_label_rows_with_the_c
     assert len(calls) == 1 and calls[0][1:4] == ["pspo_continuous.py", "--env-id", "InvertedPendulum-v2"]
     (share,) = shares
     assert share["path"] == "`python pspo_continuous.py --env-id InvertedPendulum-v2 --seed 1 --quiet` (this benchmark)"
-    assert share["table2"] and share["fits"] == 9
+    assert share["table2"] and share["fits"] == 9 and share["made_here"]
     np.testing.assert_allclose(share["share"], 0.1)
 
     monkeypatch.setattr(speed.subprocess, "run",
