@@ -409,8 +409,8 @@ def build(root: str, out: str, command: str) -> str:
     if base_rows:
         w("## PSPO against every baseline\n")
         w("The paper's claims: (1) fewer failed episodes than the baselines, (2) a return that is not worse. "
-          "Reduction = 1 − failed(PSPO) / failed(baseline), means over seeds; Welch t as in the next section "
-          "(positive: PSPO has fewer failures); return: PSPO's final return at least the baseline's minus "
+          "Reduction = 1 − failed(PSPO) / failed(baseline), means over seeds; Welch t = (failed(baseline) − "
+          "failed(PSPO)) / sqrt(s²_baseline/n_baseline + s²_PSPO/n_PSPO), positive when PSPO has fewer failures; return: PSPO's final return at least the baseline's minus "
           f"{RETURN_TOLERANCE:.0%} of |the baseline's|.\n")
         w("| environment | baseline | n (PSPO, baseline) | failed PSPO / baseline | reduction | Welch t "
           "| final return PSPO / baseline | fewer failures | return not worse |")
@@ -425,7 +425,8 @@ def build(root: str, out: str, command: str) -> str:
             if not fewer and not ret_ok:
                 beaten.append((env, b, ps, bs))
             w(f"| {env} | {LABELS[b]} | {ps['failures'][2]}, {bs['failures'][2]} | {fmt(ps['failures'][0])} / "
-              f"{fmt(bs['failures'][0])} | {pct(1 - ps['failures'][0] / bs['failures'][0])} | "
+              f"{fmt(bs['failures'][0])} | "
+              f"{pct(1 - ps['failures'][0] / bs['failures'][0]) if bs['failures'][0] > 0 else '-'} | "
               f"{'-' if math.isnan(t) else f'{t:+.1f}'} | {fmt(r_p)} / {fmt(r_b)} | {'yes' if fewer else 'no'} | "
               f"{'yes' if ret_ok else 'no'} |")
         w("")
