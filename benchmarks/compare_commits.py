@@ -213,8 +213,12 @@ def main(argv=None) -> int:
     text = report(ctx, [summarise(c, runs[(c, "base")], runs[(c, "head")]) for c in commands])
     print(text)
     if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
+        try:  # checked at the start; the disk can still fill up in the meantime
+            with open(args.out, "w") as f:
+                f.write(text)
+        except OSError as e:
+            print(f"error: could not write {args.out} ({e.strerror}); the report is printed above", file=sys.stderr)
+            return 1
     return 0
 
 

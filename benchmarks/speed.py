@@ -810,10 +810,12 @@ def main(argv=None) -> None:
     ctx["total_s"] = time.perf_counter() - t_start
     report = build_report(ctx)
     print(report)
-    out_dir = os.path.dirname(os.path.abspath(args.out))
-    os.makedirs(out_dir, exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(report)
+    try:  # checked at the start; the disk can still fill up in the meantime
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            f.write(report)
+    except OSError as e:
+        sys.exit(f"error: could not write {args.out} ({e.strerror}); the report is printed above")
     log(f"wrote {args.out}")
 
 

@@ -14,6 +14,7 @@ import pickle
 import platform
 import signal
 import sys
+import tempfile
 import time
 
 import tyro
@@ -62,11 +63,19 @@ def package_versions() -> dict:
 
 
 def _creatable_dir(path: str) -> bool:
-    """Whether `path` is a writable directory or could be created as one."""
+    """Whether `path` is a writable directory or could be created as one. Its nearest existing
+    ancestor must take a new directory: tried for real, because permission bits do not stop root
+    and say nothing of /proc or a read-only mount."""
     probe = os.path.abspath(path)
     while not os.path.exists(probe):
         probe = os.path.dirname(probe)
-    return os.path.isdir(probe) and os.access(probe, os.W_OK)
+    if not (os.path.isdir(probe) and os.access(probe, os.W_OK)):
+        return False
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".pspo_write_probe_", dir=probe))
+    except OSError:
+        return False
+    return True
 
 
 def check_output_dir(output_dir: str, flag: str = "--output-dir") -> None:

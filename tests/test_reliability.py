@@ -224,7 +224,8 @@ def _bad_inputs(script, tmp_path):
         (["--resume", str(garbage)], "cannot read"),
         (["--resume", str(not_a_run), "--seed", "7"], "only --epochs and --quiet"),  # would be ignored silently
         (["--output-dir", str(a_file / "sub")], "not writable"),
-    ]
+    ] + ([(["--output-dir", "/proc/pspo_no_such_dir"], "not writable")]  # writable by mode bits to root, yet not
+         if os.path.isdir("/proc/self") else [])
 
 
 @pytest.mark.parametrize("script", sorted(SCRIPTS))
@@ -268,3 +269,13 @@ def test_help_says_what_a_none_default_means_once(script, capsys):
     text = capsys.readouterr().out
     assert "--epochs" in text and "Table 2 budget" in text
     assert "(default: None)" not in text and "(default: 4000)" in text
+
+
+def test_write_probe_tries_for_real_and_leaves_nothing(tmp_path):
+    from shield.runs import _creatable_dir, check_output_file
+    assert _creatable_dir(str(tmp_path / "new" / "deeper"))
+    assert not (tmp_path / "new").exists() and os.listdir(tmp_path) == []  # the probe is gone
+    if os.path.isdir("/proc/self"):  # os.access says yes to root here; making a directory does not
+        assert not _creatable_dir("/proc/pspo_no_such_dir")
+        with pytest.raises(ArgumentError, match="cannot be written"):
+            check_output_file("/proc/pspo_no_such_file.md")
