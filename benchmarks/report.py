@@ -419,22 +419,23 @@ def build(root: str, out: str, command: str) -> str:
         for env, b in base_rows:
             ps, bs = stats[(env, "pspo")], stats[(env, b)]
             t = welch_t(ps, bs)
-            fewer = ps["failures"][0] < bs["failures"][0]
+            f_p, f_b = ps["failures"][0], bs["failures"][0]
             r_p, r_b = ps["final_return"][0], bs["final_return"][0]
-            ret_ok = bool(np.isfinite(r_p) and np.isfinite(r_b) and r_p >= r_b - RETURN_TOLERANCE * abs(r_b))
-            if not fewer and not ret_ok:
+            returns = bool(np.isfinite(r_p) and np.isfinite(r_b))
+            ret_ok = returns and r_p >= r_b - RETURN_TOLERANCE * abs(r_b)
+            if f_b < f_p and returns and not ret_ok:  # strictly fewer failures and a better return
                 beaten.append((env, b, ps, bs))
-            w(f"| {env} | {LABELS[b]} | {ps['failures'][2]}, {bs['failures'][2]} | {fmt(ps['failures'][0])} / "
-              f"{fmt(bs['failures'][0])} | "
-              f"{pct(1 - ps['failures'][0] / bs['failures'][0]) if bs['failures'][0] > 0 else '-'} | "
-              f"{'-' if math.isnan(t) else f'{t:+.1f}'} | {fmt(r_p)} / {fmt(r_b)} | {'yes' if fewer else 'no'} | "
-              f"{'yes' if ret_ok else 'no'} |")
+            w(f"| {env} | {LABELS[b]} | {ps['failures'][2]}, {bs['failures'][2]} | {fmt(f_p)} / {fmt(f_b)} | "
+              f"{pct(1 - f_p / f_b) if f_b > 0 else '-'} | {'-' if math.isnan(t) else f'{t:+.1f}'} | "
+              f"{fmt(r_p)} / {fmt(r_b)} | {'yes' if f_p < f_b else 'no'} | "
+              f"{('yes' if ret_ok else 'no') if returns else '-'} |")
         w("")
         for env, b, ps, bs in beaten:
+            n = min(ps["failures"][2], bs["failures"][2])
             w(f"- **{env}**: {LABELS[b]} beats PSPO on both counts: {fmt(bs['failures'][0])} failed episodes "
               f"against PSPO's {fmt(ps['failures'][0])}, at a final return of {fmt(bs['final_return'][0])} against "
-              f"{fmt(ps['final_return'][0])}" + (f" (only {bs['failures'][2]} seed(s) of {LABELS[b]})"
-                                                 if bs["failures"][2] < 5 else "") + ".")
+              f"{fmt(ps['final_return'][0])}" + (f" (seeds: PSPO {ps['failures'][2]}, {LABELS[b]} {bs['failures'][2]})"
+                                                 if n < 5 else "") + ".")
         if beaten:
             w("")
 
@@ -456,7 +457,7 @@ def build(root: str, out: str, command: str) -> str:
             s, p = stats[(env, c)], stats[(env, "ppo")]
             (m, sd, n), mp = s["failures"], p["failures"][0]
             t = welch_t(s, p)
-            w(f"| {env} | `{c}` | {n} | {fmt(m, sd)} | {pct(1 - m / mp)} | "
+            w(f"| {env} | `{c}` | {n} | {fmt(m, sd)} | {pct(1 - m / mp) if mp > 0 else '-'} | "
               f"{'-' if math.isnan(t) else f'{t:+.1f}'} | {fmt(s['final_return'][0])} ({fmt(p['final_return'][0])}) |")
         w("")
 

@@ -348,7 +348,7 @@ def fit_share(run_dir: str) -> list[dict]:
                 continue
             fit = sum(float(r["shield_fit_seconds"] or 0.0) for r in rows)
             wall = float(rows[-1]["wall_time"])
-            fits = int(float(rows[-1].get("shield_fits") or 0))
+            fits = int(float(rows[-1]["shield_fits"])) if rows[-1].get("shield_fits") else None  # older runs: none
             flags = [("no shield" if config.get("shield") is False else None),
                      ("no aux" if config.get("aux") is False else None)]
             env = config.get("gym_id") or config.get("env_id", "?")
@@ -581,7 +581,7 @@ def build_report(ctx: dict) -> str:
                 continue
             note = "" if s["table2"] else f", not a Table 2 run ({s['table2_budget']} epochs x 4000 steps)"
             add(f"| {s['path']} | {s['env']} | {s['epochs']} ({s['budget']}){note} | {s['epsilon']} | "
-                f"{s['flags']} | {s['fits']} | {s['fit_s']:.1f} | {s['wall_s']:.1f} | {fmt(s['share'], '.1%')} |")
+                f"{s['flags']} | {'-' if s['fits'] is None else s['fits']} | {s['fit_s']:.1f} | {s['wall_s']:.1f} | {fmt(s['share'], '.1%')} |")
     add("")
 
     if ctx.get("full"):
@@ -625,7 +625,8 @@ def pspo_gap(r: dict, key: str) -> str:
     if compile_s >= 0.05:  # sps leaves compiles out, the collect and update seconds below hold them
         parts.append(f"recompiles {compile_s:.2f} s an epoch (shapes growing with the forest and the unsafe buffer)")
     if ppo.get("update_s") is not None and run.get("update_s") is not None:
-        parts.append(f"update {run['update_s']:.2f} s vs PPO's {ppo['update_s']:.2f} s (aux + distillation)")
+        parts.append(f"update {run['update_s']:.2f} s vs PPO's {ppo['update_s']:.2f} s (aux + distillation"
+                     + (", recompiles included)" if compile_s >= 0.05 else ")"))
     if run.get("collect_sps_no_fit") and ppo.get("collect_sps"):
         parts.append(f"collection without refits {fmt(run['collect_sps_no_fit'])} vs PPO's "
                      f"{fmt(ppo['collect_sps'])} steps/s (shield query, blocked candidates)")
@@ -696,7 +697,7 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
     shares = [s for s in ctx["shares"] if "error" not in s and s.get("share") is not None]
     if not shares:
         out.append((f"shield fitting <= {TARGET_FIT_SHARE:.0%} of a Table 2 run's wall time",
-                    "n/a (pass --run-dir or --table2-runs)", None, ""))
+                    "n/a (no whole run: --run-dir, or --table2-runs with an env whose shield blocks)", None, ""))
     by_env = {}
     for sh in shares:
         by_env.setdefault((sh["env"], sh["table2"], sh["flags"], bool(sh.get("made_here"))), []).append(sh)

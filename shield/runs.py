@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import importlib.metadata
@@ -65,16 +66,18 @@ def package_versions() -> dict:
 def _creatable_dir(path: str) -> bool:
     """Whether `path` is a writable directory or could be created as one. Its nearest existing
     ancestor must take a new directory: tried for real, because permission bits do not stop root
-    and say nothing of /proc or a read-only mount."""
+    (on /proc, say)."""
     probe = os.path.abspath(path)
     while not os.path.exists(probe):
         probe = os.path.dirname(probe)
     if not (os.path.isdir(probe) and os.access(probe, os.W_OK)):
         return False
     try:
-        os.rmdir(tempfile.mkdtemp(prefix=".pspo_write_probe_", dir=probe))
+        made = tempfile.mkdtemp(prefix=".pspo_write_probe_", dir=probe)
     except OSError:
         return False
+    with contextlib.suppress(OSError):  # writable all the same (e.g. an append-only directory)
+        os.rmdir(made)
     return True
 
 

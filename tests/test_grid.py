@@ -307,5 +307,5 @@ def test_report_pspo_against_every_baseline_by_hand(tmp_path):
     # VPG: mean 410, s^2 100 -> t = 300 / sqrt(200/3) = +36.7; PSPO's return is higher.
     assert "| LunarLanderContinuous-v2 | BASE3 (VPG) | 3, 3 | 110.0 / 410.0 | 73.2% | +36.7 | 100.0 / -50.0 | yes | yes |" in text
     assert ("- **LunarLanderContinuous-v2**: BASE2 (SAC) beats PSPO on both counts: 35.0 failed episodes against "
-            "PSPO's 110.0, at a final return of 250.0 against 100.0 (only 3 seed(s) of BASE2 (SAC)).") in text
+            "PSPO's 110.0, at a final return of 250.0 against 100.0 (seeds: PSPO 3, BASE2 (SAC) 3).") in text
     assert "BASE3 (VPG) beats" not in text
