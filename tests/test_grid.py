@@ -309,3 +309,18 @@ def test_report_pspo_against_every_baseline_by_hand(tmp_path):
     assert ("- **LunarLanderContinuous-v2**: BASE2 (SAC) beats PSPO on both counts: 35.0 failed episodes against "
             "PSPO's 110.0, at a final return of 250.0 against 100.0 (seeds: PSPO 3, BASE2 (SAC) 3).") in text
     assert "BASE3 (VPG) beats" not in text
+
+
+def test_report_survives_baselines_without_failures(tmp_path):
+    """PPO and SAC with no failure at all: reductions are '-', never a ZeroDivisionError; a tie is no win."""
+    root = str(tmp_path / "runs")
+    jobs = {(j.cell, j.seed): j for j in rg.plan(algos=["pspo", "ppo", "sac", "shield_only"],
+                                                 envs=["LunarLanderContinuous-v2"], seeds=[1, 2], epochs=4)}
+    for (cell, seed), job in jobs.items():
+        rows = [{"epoch": e, "cumulative_failures": 0, "cumulative_episodes": 10 * e,
+                 "episodic_return": 5.0 if cell == "sac" else 1.0} for e in range(1, 5)]
+        make_run(job.seed_dir(root), name=f"LunarLanderContinuous-v3__{cell}__{seed}__1", rows=rows)
+    text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
+    assert "| LunarLanderContinuous-v2 | `shield_only` | 2 | 0.0 ± 0.0 | - |" in text
+    assert "| LunarLanderContinuous-v2 | BASE2 (SAC) | 2, 2 | 0.0 / 0.0 | - | - | 1.0 / 5.0 | no | no |" in text
+    assert "beats PSPO" not in text  # equal failures: not "fewer"
