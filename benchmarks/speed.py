@@ -169,6 +169,22 @@ def run_dir_context(keep_dir: str | None, prefix: str):
     return contextlib.nullcontext(tempfile.mkdtemp(prefix=f"{prefix}_", dir=keep_dir))
 
 
+def run_training(cmd: list[str], timeout: float) -> tuple[object, str]:
+    """Run a training command from the repository root: (exit code, or why it timed out; its stderr)."""
+    try:
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+        return proc.returncode, proc.stderr
+    except subprocess.TimeoutExpired as e:
+        err = e.stderr.decode(errors="replace") if isinstance(e.stderr, bytes) else (e.stderr or "")
+        return f"timeout after {timeout:.0f} s", err
+
+
+def last_line(text: str | None) -> str:
+    """The last non-blank line of a process's stderr (its error message), at most 200 characters."""
+    lines = [line for line in (text or "").strip().splitlines() if line.strip()]
+    return lines[-1][:200] if lines else ""
+
+
 def run_script(script: str, env_arg: str, flags: tuple[str, ...], epochs: int, measured: int, timeout: float,
                keep_dir: str | None = None) -> dict:
     """Run one training script for `epochs` epochs and summarise the last `measured` rows of its metrics.csv.
@@ -178,12 +194,7 @@ def run_script(script: str, env_arg: str, flags: tuple[str, ...], epochs: int, m
                "--output-dir", out_dir, *flags]
         shown = shlex.join(["python", script, "--env-id", env_arg, "--epochs", str(epochs), *COMMON_FLAGS, *flags])
         start = time.perf_counter()
-        try:
-            proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
-            rc, err = proc.returncode, proc.stderr
-        except subprocess.TimeoutExpired as e:
-            err = e.stderr.decode(errors="replace") if isinstance(e.stderr, bytes) else (e.stderr or "")
-            rc = f"timeout after {timeout:.0f} s"
+        rc, err = run_training(cmd, timeout)
         process_s = time.perf_counter() - start
         result = {"command": shown, "process_seconds": process_s, "rc": rc, "output_dir": out_dir}
         paths = glob.glob(os.path.join(out_dir, "*", "metrics.csv"))
@@ -192,8 +203,7 @@ def run_script(script: str, env_arg: str, flags: tuple[str, ...], epochs: int, m
             with open(paths[0], newline="") as f:
                 rows = list(csv.DictReader(f))
     if rc != 0 or len(rows) < epochs:
-        last = [line for line in (err or "").strip().splitlines() if line.strip()][-1:] or [""]
-        result["error"] = f"rc={rc}, {len(rows)} of {epochs} epochs; {last[0][:200]}"
+        result["error"] = f"rc={rc}, {len(rows)} of {epochs} epochs; {last_line(err)}"
         return result
     num = lambda r, k: float(r[k]) if r.get(k) not in (None, "") else None
     meas = rows[-measured:]
@@ -394,14 +404,9 @@ def table2_runs(env_specs, timeout: float, keep_dir: str | None = None) -> list[
         log(f"{env}: whole Table 2 run for the fit share: {shown}")
         with run_dir_context(keep_dir, "table2") as out_dir:
             cmd = [sys.executable, script, "--env-id", env, "--seed", "1", "--quiet", "--output-dir", out_dir]
-            try:
-                proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
-                rc, err = proc.returncode, proc.stderr
-            except subprocess.TimeoutExpired:
-                rc, err = f"timeout after {timeout:.0f} s", ""
+            rc, err = run_training(cmd, timeout)
             if rc != 0:
-                last = [line for line in (err or "").strip().splitlines() if line.strip()][-1:] or [""]
-                out.append({"path": f"`{shown}`", "error": f"rc={rc}; {last[0][:200]}"})
+                out.append({"path": f"`{shown}`", "error": f"rc={rc}; {last_line(err)}"})
                 continue
             for share in fit_share(out_dir):
                 share["path"], share["made_here"] = f"`{shown}` (this benchmark)", True
