@@ -29,7 +29,7 @@ import sys
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import flax.linen as nn
 import jax
@@ -39,10 +39,23 @@ import optax
 from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield import AdaptiveShield, UnknownEnvError, forest_predict, make_vector_env, resolve_env, step_outcome
+from shield import (AdaptiveShield, UnknownEnvError, failures_after, forest_predict, make_vector_env, resolve_env,
+                    step_outcome)
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, progress, require,
                          to_host)
+
+
+# beyond the paper: the departures of PSPO+ (README "Design decisions"). An option left unset takes its
+# variant's value; `paper` is Algorithm 1 as published (and as this file always ran), `plus` the
+# combination chosen from the screening in results/README.md, the same on every environment.
+VARIANTS = {
+    "paper": {"substitute_update": "paper", "label_horizon": 1, "fallback": "first", "distill_ub_weight": "once",
+              "epsilon": None},  # epsilon None: Table 1's
+    "plus": {"substitute_update": "drop", "label_horizon": 10, "fallback": "first", "distill_ub_weight": "multiplicity",
+             "epsilon": 0.85},
+}
+SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
 
 @dataclass
@@ -70,6 +83,22 @@ class Args:
     """explore under the learned shield (off: no masking; the unsafe buffer holds only failures)"""
     aux: bool = True
     """run the auxiliary phase and AuxUpdate (with --no-shield: BASE1, PPO with penalty)"""
+    variant: Literal["paper", "plus"] = "paper"
+    """'paper': Algorithm 1 as published; 'plus': PSPO+, the departures below chosen from the screening
+    (README). Options given explicitly override the variant's values"""
+
+    # beyond the paper: each option defaults to its variant's value (paper: the first choice listed)
+    substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty"]], DESCRIBED] = None
+    """PPO on a step where the first candidate was blocked and a later one executed: 'paper' trains on it as a
+    sample of pi; 'drop' leaves it out of the policy loss (the critic keeps it); 'penalty' trains the blocked
+    first candidate instead, as a one-step terminal with return PENALTY (Recovery RL)"""
+    label_horizon: Annotated[Optional[int], DESCRIBED] = None
+    """the shield labels the H executed steps that end in a failure unsafe (1: the paper's one-step label)"""
+    fallback: Annotated[Optional[Literal["first", "lowest"]], DESCRIBED] = None
+    """when every candidate is blocked, execute the 'first' (the paper) or the one of 'lowest' P(unsafe)"""
+    distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], DESCRIBED] = None
+    """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
+    EB + UB concatenation counts it: a fallback state n_max_samp + 1 times)"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -147,6 +176,9 @@ def validate(args: Args):
     except UnknownEnvError as e:
         raise ArgumentError(str(e))
     require(not spec.discrete, f"{args.env_id} has discrete actions: use pspo_discrete.py")
+    for name, value in VARIANTS[args.variant].items():  # explicit flags override the variant
+        if getattr(args, name) is None:
+            setattr(args, name, value)
     args.epochs = spec.epochs if args.epochs is None else args.epochs
     args.epsilon = spec.epsilon if args.epsilon is None else args.epsilon
     args.penalty = spec.penalty if args.penalty is None else args.penalty
@@ -154,7 +186,7 @@ def validate(args: Args):
     require(0.0 <= args.epsilon <= 1.0, f"--epsilon must be in [0, 1], got {args.epsilon}")
     for name in ("epochs", "steps_per_epoch", "num_envs", "n_ss_update", "n_max_samp", "update_epochs",
                  "num_minibatches", "aux_epochs", "distill_epochs", "hidden", "shield_trees", "shield_memory",
-                 "eval_episodes"):
+                 "eval_episodes", "label_horizon"):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     require(args.eval_every >= 0, f"--eval-every must be >= 0, got {args.eval_every}")
     require(args.checkpoint_every >= 0, f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
@@ -224,19 +256,22 @@ def gaussian_kl(target_mean, target_log_std, mean, log_std):
     return (log_std - target_log_std + 0.5 * numerator * jnp.exp(-2.0 * log_std) - 0.5).sum(-1)
 
 
-def first_allowed(p_unsafe, epsilon):
+def first_allowed(p_unsafe, epsilon, fallback="first"):
     """Algo 1 L7-15 on candidates drawn all at once. p_unsafe: (E, K) P(unsafe) of the K
     candidates in draw order. Returns the index executed (first allowed; 0 if none is: the
-    fallback), the blocked mask (every candidate before it, or all K on fallback) and the fallback flag."""
+    fallback), the blocked mask (every candidate before it, or all K on fallback) and the fallback flag.
+    beyond the paper: fallback="lowest" executes the candidate of lowest P(unsafe) when all are blocked."""
     allowed = p_unsafe <= epsilon
     any_allowed = allowed.any(axis=1)
-    idx = jnp.where(any_allowed, jnp.argmax(allowed, axis=1), 0)
+    on_fallback = 0 if fallback == "first" else jnp.argmin(p_unsafe, axis=1)
+    idx = jnp.where(any_allowed, jnp.argmax(allowed, axis=1), on_fallback)
     k = jnp.arange(p_unsafe.shape[1])
     blocked = jnp.where(any_allowed[:, None], k[None, :] < idx[:, None], True)
     return idx, blocked, ~any_allowed
 
 
-def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_candidates, n_trees, use_shield=True):
+def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_candidates, n_trees, use_shield=True,
+                    fallback="first"):
     """Algo 1 L6-15 for E envs at once: draw K = `num_candidates` actions per env from pi, query the
     compiled shield on the rows [obs, clipped candidate], take the first allowed candidate
     (fallback: the first). The first candidate of every env is queried first; the other E * (K - 1)
@@ -264,7 +299,7 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
             lambda: forest_predict(forest, features[:, 1:].reshape(E * (K - 1), -1), n_trees)[:, 0].reshape(E, K - 1),
             lambda: jnp.zeros((E, K - 1)),  # never looked at: every env executes its first candidate
         )
-        idx, blocked, fallback = first_allowed(jnp.concatenate([p_first[:, None], p_rest], axis=1), epsilon)
+        idx, blocked, fallback = first_allowed(jnp.concatenate([p_first[:, None], p_rest], axis=1), epsilon, fallback)
     else:
         idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
     sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
@@ -338,7 +373,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     eval_envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False) if args.eval_every else None
     shield = AdaptiveShield(obs_dim, action_dim=action_dim, epsilon=args.epsilon, n_estimators=args.shield_trees,
                             memory_cap=args.shield_memory, seed=args.seed, max_depth=args.shield_max_depth,
-                            feature_names=list(spec.obs_names))
+                            feature_names=list(spec.obs_names), label_horizon=args.label_horizon)
 
     # -- Networks --------------------------------------------------------------------------------
     actor = GaussianActor(action_dim, args.hidden, args.init_log_std)
@@ -367,7 +402,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         mean, log_std = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
         sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
-            mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield)
+            mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield, args.fallback)
         return sampled, executed, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 
     def policy_phase(actor_state, critic_state, batch, key):
@@ -377,7 +412,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
             def actor_loss(params):
                 logp, ent = log_prob_entropy(params, mb["obs"], mb["actions"])
-                return ppo_policy_loss(logp, mb["logp"], mb["adv"], ent, jnp.ones_like(logp), args.clip_coef, args.ent_coef)
+                mask = mb["mask"] if "mask" in mb else jnp.ones_like(logp)
+                return ppo_policy_loss(logp, mb["logp"], mb["adv"], ent, mask, args.clip_coef, args.ent_coef)
 
             def critic_loss(params):
                 return 0.5 * ((value_fn(params, mb["obs"]) - mb["returns"]) ** 2).mean()
@@ -386,10 +422,28 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             v_loss, gv = jax.value_and_grad(critic_loss)(c_s.params)
             return (a_s.apply_gradients(grads=g), c_s.apply_gradients(grads=gv)), (pg, v_loss, ent, kl, cf)
 
-        batch = dict(batch, adv=(batch["adv"] - batch["adv"].mean()) / (batch["adv"].std() + 1e-8))
+        if args.substitute_update == "paper":
+            batch = dict(batch, adv=(batch["adv"] - batch["adv"].mean()) / (batch["adv"].std() + 1e-8))
+        else:
+            batch = substitute_rows(actor_state.params, batch)
         (actor_state, critic_state), key, m = minibatch_scan(
             (actor_state, critic_state), batch, key, args.update_epochs, args.num_minibatches, step)
         return actor_state, critic_state, key, m
+
+    def substitute_rows(actor_params, batch):
+        """beyond the paper: the policy loss on substituted steps (executed a later candidate). 'drop': masked
+        out; 'penalty': the blocked first candidate (as sampled) in their place, advantage PENALTY - V(s),
+        old log-prob from the actor that proposed it. Advantages normalised over the rows the loss keeps."""
+        sub = batch["substituted"]
+        adv, mask = batch["adv"], (1.0 - sub) if args.substitute_update == "drop" else jnp.ones_like(sub)
+        if args.substitute_update == "penalty":
+            proposal_logp, _ = log_prob_entropy(actor_params, batch["obs"], batch["proposal"])
+            batch = dict(batch, actions=jnp.where(sub[:, None] > 0, batch["proposal"], batch["actions"]),
+                         logp=jnp.where(sub > 0, proposal_logp, batch["logp"]))
+            adv = jnp.where(sub > 0, batch["penalty"] - batch["values"], adv)
+        mean = masked_mean(adv, mask)
+        adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
+        return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask}
 
     def aux_phase(snapshot, critic_params, eb, ub, penalty, key):
         """Algo 1 L34-38 (GUIDE 1.9): pi_aux starts as a copy of the actor and is trained with the
@@ -424,10 +478,11 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     def num_aux_minibatches(ub):
         return args.num_minibatches + ub["obs"].shape[0] // (N // args.num_minibatches)
 
-    def aux_update(snapshot, aux_params, obs, in_ub, key):
+    def aux_update(snapshot, aux_params, obs, in_ub, ub_count, key):
         """Algo 1 L39-42 (GUIDE 1.10): minimise KL(target || pi) over the EB states, where target is
         pi_aux on states that appear in UB and the pre-phase actor snapshot elsewhere, both frozen.
-        The log-std is shared by all states, so the UB states pull it towards pi_aux's in proportion."""
+        The log-std is shared by all states, so the UB states pull it towards pi_aux's in proportion.
+        beyond the paper (distill_ub_weight = multiplicity): a UB state weighs its number of UB rows."""
         aux_mean, aux_log_std = actor.apply(aux_params, obs)
         snap_mean, snap_log_std = actor.apply(snapshot, obs)
         target = {"mean": jnp.where(in_ub[:, None] > 0, aux_mean, snap_mean),
@@ -438,11 +493,17 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             return gaussian_kl(target["mean"], target["log_std"], *actor.apply(params, obs))
 
         def step(s, mb):
-            l, g = jax.value_and_grad(lambda p: kl_to_target(p, mb["obs"], mb["target"]).mean())(s.params)
+            if args.distill_ub_weight == "once":
+                loss = lambda p: kl_to_target(p, mb["obs"], mb["target"]).mean()
+            else:
+                loss = lambda p: (mb["weight"] * kl_to_target(p, mb["obs"], mb["target"])).sum() / mb["weight"].sum()
+            l, g = jax.value_and_grad(loss)(s.params)
             return s.apply_gradients(grads=g), l
 
-        state, key, loss = minibatch_scan(state, {"obs": obs, "target": target}, key, args.distill_epochs,
-                                          args.num_minibatches, step)
+        data = {"obs": obs, "target": target}
+        if args.distill_ub_weight == "multiplicity":
+            data["weight"] = jnp.maximum(ub_count, 1.0)
+        state, key, loss = minibatch_scan(state, data, key, args.distill_epochs, args.num_minibatches, step)
         kl = kl_to_target(state.params, obs, target)
         return state.params, key, loss, masked_mean(kl, in_ub), masked_mean(kl, 1.0 - in_ub)
 
@@ -502,15 +563,17 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         counters["episodes_since_fit"])
     obs, _ = envs.reset(seed=reset_seed)
     ep_return, ep_length = np.zeros(E), np.zeros(E, np.int64)
+    since_substitution = np.full(E, np.iinfo(np.int64).max // 2)  # diagnostics; episodes restart on resume
     bar = progress(args.epochs, args.quiet, f"PSPO {spec.gym_id}")
     bar.update(first_epoch - 1)
 
     def record_steps(start, stop):
         """L20 / L24: every executed (s, a) of EB steps [start, stop) with its label, into the shield
         memory. Recorded in batches (before each fit and at the end of the epoch), which leaves the
-        memory exactly as step-by-step recording would, at a fraction of the per-step cost."""
+        memory exactly as step-by-step recording would, at a fraction of the per-step cost. With
+        --label-horizon H > 1 the shield holds back the last H - 1 steps until their labels are final."""
         if args.shield and stop > start:
-            shield.record(eb_obs[start:stop].reshape(-1, obs_dim), eb_executed[start:stop].reshape(-1, action_dim), eb_failed[start:stop].reshape(-1))
+            shield.record_steps(eb_obs[start:stop], eb_executed[start:stop], eb_failed[start:stop], eb_dones[start:stop])
 
     for epoch in range(first_epoch, args.epochs + 1):  # L1; EB and UB (L2-3) are the buffers above, overwritten
         epoch_start, compile_before = time.perf_counter(), compile_seconds()
@@ -528,6 +591,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                 run.save_checkpoint(epoch - 1, good_counters, **{**good_state, "shield": pickle.loads(good_state["shield"])})
                 raise
         ep_returns, ep_lengths, n_failures, fit_seconds = [], [], 0, 0.0
+        recall_hits, recall_rows = 0, 0
 
         # -- Data collection phase (L4-28) ----------------------------------------------------
         recorded = 0  # EB steps [0, recorded) are in the shield memory
@@ -564,6 +628,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                 # consulted, so it is fitted once, at the end (both documented deviations, for speed).
                 if shield.has_new_unsafe and query_shield:
                     fit_seconds += shield.fit()["seconds"]
+                    recall_hits, recall_rows = recall_hits + shield.recall_hits, recall_rows + shield.recall_rows
                 episodes_since_fit = 0
         record_steps(recorded, T)
         global_step += N
@@ -580,6 +645,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         flat = lambda x: jnp.asarray(x.reshape(N, *x.shape[2:]))
         batch = {"obs": flat(eb_obs), "actions": flat(eb_actions), "logp": flat(eb_logp), "adv": adv.reshape(N),
                  "returns": returns.reshape(N)}
+        substituted = blocked_buf.any(axis=2) & ~fallback_buf  # executed a later candidate than the first
+        if args.substitute_update != "paper":
+            batch |= {"substituted": flat(substituted.astype(np.float32)), "proposal": flat(cand_buf[:, :, 0]),
+                      "values": flat(eb_values), "penalty": np.float32(args.penalty)}
         actor_state, critic_state, key, (pg_loss, v_loss, entropy, approx_kl, clip_frac) = policy_phase(
             actor_state, critic_state, batch, key)
         guard("policy phase (PPO loss or parameters)", (pg_loss, v_loss), (actor_state.params, critic_state.params))
@@ -605,8 +674,9 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                                                           np.float32(args.penalty), key)
             guard("aux phase (loss or aux parameters)", (aux_loss,), (aux_params,))
             in_ub = (blocked_buf.any(axis=2) | eb_failed).reshape(N).astype(np.float32)
+            ub_count = (blocked_buf.sum(axis=2) + eb_failed).reshape(N).astype(np.float32)
             new_params, key, distill_loss, kl_ub, kl_eb = aux_update(snapshot, aux_params, batch["obs"],
-                                                                     jnp.asarray(in_ub), key)
+                                                                     jnp.asarray(in_ub), jnp.asarray(ub_count), key)
             guard("AuxUpdate (distillation loss or actor parameters)", (distill_loss,), (new_params,))
             actor_state = actor_state.replace(params=new_params)
             aux_row = {"aux_loss": float(aux_loss), "aux_kl": float(aux_kl), "distill_loss": float(distill_loss),
@@ -617,6 +687,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
         cum_episodes += len(ep_returns)
         cum_failures += n_failures
+        substitute_failures, since_substitution = failures_after(substituted, eb_failed, eb_dones > 0,
+                                                                 SUBSTITUTE_WINDOW, since_substitution)
         row = {
             "epoch": epoch, "global_step": global_step, "episodes": len(ep_returns), "failures": n_failures,
             "cumulative_episodes": cum_episodes, "cumulative_failures": cum_failures,
@@ -628,6 +700,9 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             "blocked_candidates": int(blocked_buf.sum()), "fallbacks": int(fallback_buf.sum()), "unsafe_buffer_size": n_ub,
             "shield_memory": shield.n_safe + shield.n_unsafe, "shield_unsafe_samples": shield.n_unsafe,
             "shield_fits": shield.n_fits, "shield_fit_seconds": fit_seconds,
+            "substituted_steps": int(substituted.sum()), "fallback_failures": int((eb_failed & fallback_buf).sum()),
+            "substitute_failures": substitute_failures,
+            "shield_recall": recall_hits / recall_rows if recall_rows else None,
             "policy_loss": float(pg_loss), "value_loss": float(v_loss), "entropy": float(entropy),
             "approx_kl": float(approx_kl), "clip_fraction": float(clip_frac), **aux_row,
         }

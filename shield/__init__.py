@@ -2,11 +2,11 @@
 learned random-forest shield (`adaptive`) with its compiled JAX predictor (`forest`), and run
 bookkeeping (`runs`). It knows nothing of PPO; the scripts own the algorithms."""
 
-from shield.adaptive import AdaptiveShield
+from shield.adaptive import AdaptiveShield, all_action_rows, failures_after, multi_step_labels, one_hot_features
 from shield.envs import (ENV_SPECS, EnvSpec, SafetyWrapper, UnknownEnvError, make_env, make_vector_env,
                          resolve_env, step_outcome, supported_ids)
 from shield.forest import ForestArrays, export_forest, forest_predict
 
-__all__ = ["AdaptiveShield", "ENV_SPECS", "EnvSpec", "ForestArrays", "SafetyWrapper", "UnknownEnvError",
+__all__ = ["AdaptiveShield", "all_action_rows", "failures_after", "multi_step_labels", "one_hot_features", "ENV_SPECS", "EnvSpec", "ForestArrays", "SafetyWrapper", "UnknownEnvError",
            "export_forest", "forest_predict", "make_env", "make_vector_env", "resolve_env", "step_outcome",
            "supported_ids"]

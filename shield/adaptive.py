@@ -15,19 +15,74 @@ from sklearn.ensemble import RandomForestClassifier
 from shield.forest import ForestArrays, capacities, export_forest, forest_predict
 
 
+def one_hot_features(obs, actions, n_actions: int, xp=np):
+    """The binary discrete shield's features [observation, one-hot action] (`xp`: numpy or jax.numpy,
+    so the host memory and the jitted query build the same rows)."""
+    return xp.concatenate([xp.asarray(obs, xp.float32), xp.eye(n_actions, dtype=xp.float32)[actions]], axis=-1)
+
+
+def all_action_rows(obs, n_actions: int):
+    """(E, obs_dim) -> (E * n_actions, obs_dim + n_actions): one binary-shield row per (env, action)."""
+    E = obs.shape[0]
+    actions = jnp.tile(jnp.arange(n_actions), E)
+    return one_hot_features(jnp.repeat(obs, n_actions, axis=0), actions, n_actions, xp=jnp)
+
+
+def multi_step_labels(failed: np.ndarray, dones: np.ndarray, horizon: int) -> np.ndarray:
+    """(T, E) time-major steps -> (T, E) unsafe labels: a failure at step t marks steps t-H+1 .. t of the
+    same episode unsafe (H = `horizon`; H = 1 is the paper's one-step label, Section 4.1)."""
+    labels = np.zeros(failed.shape, bool)
+    left = np.zeros(failed.shape[1:], np.int64)  # how many more earlier steps the next failure reaches
+    for t in range(failed.shape[0] - 1, -1, -1):
+        left = np.where(dones[t], 0, left)  # an episode ended at t: failures after it do not reach back
+        left = np.where(failed[t], horizon, left)
+        labels[t] = left > 0
+        left = np.maximum(left - 1, 0)
+    return labels
+
+
+def failures_after(flags: np.ndarray, failed: np.ndarray, dones: np.ndarray, window: int,
+                   since: np.ndarray) -> tuple[int, np.ndarray]:
+    """Diagnostic over time-major (T, E) steps: failures that happen within `window` steps (0 .. window-1
+    steps later, same episode) of a step where `flags` is set. `since` (E,) carries, from the previous
+    block, the steps since each env's last flagged step (large: none in this episode). Returns
+    (count, since) for the next block."""
+    count = 0
+    for t in range(flags.shape[0]):
+        since = np.where(flags[t], 0, since)
+        count += int((failed[t] & (since < window)).sum())
+        since = np.where(dones[t], np.iinfo(np.int64).max // 2, since + 1)
+    return count, since
+
+
 class AdaptiveShield:
     """Discrete (`n_actions` given): features = observation, label 0 = safe, label i+1 = action i
     led to an unsafe next state (the paper's relabeling trick); P_unsafe(s, i) is the probability
-    of label i+1. Continuous (`action_dim` given): features = [observation, action], binary label.
+    of label i+1. With `binary_actions` (beyond the paper): features = [observation, one-hot action]
+    and a binary label, so the unsafe mass of a state is not split across its actions.
+    Continuous (`action_dim` given): features = [observation, action], binary label.
 
     Memory: every unsafe sample is kept; safe samples are a uniform reservoir of `memory_cap`
-    rows, so the cost of a refit stops growing with the length of the run."""
+    rows, so the cost of a refit stops growing with the length of the run.
+
+    Labels: `record` takes rows already labelled; `record_steps` takes time-major blocks of executed
+    steps and labels them, with `label_horizon` H > 1 (beyond the paper) the H steps that end in a
+    failure, holding back the last H - 1 steps until the next block can no longer change them."""
 
     def __init__(self, obs_dim: int, n_actions: int | None = None, action_dim: int | None = None,
                  epsilon: float = 0.9, n_estimators: int = 50, memory_cap: int = 20_000, seed: int = 0,
-                 max_depth: int | None = None, n_jobs: int = 2, feature_names: list[str] | None = None):
+                 max_depth: int | None = None, n_jobs: int = 2, feature_names: list[str] | None = None,
+                 binary_actions: bool = False, label_horizon: int = 1):
         if (n_actions is None) == (action_dim is None):
             raise ValueError("give exactly one of n_actions (discrete) or action_dim (continuous)")
+        if binary_actions and n_actions is None:
+            raise ValueError("binary_actions is for discrete actions (n_actions)")
+        if label_horizon < 1:
+            raise ValueError("label_horizon must be >= 1")
+        self.binary_actions = binary_actions
+        self.label_horizon = label_horizon
+        self._pending = None  # the last H - 1 steps of record_steps, labels not final yet
+        self.recall_hits, self.recall_rows = 0, 0  # at the last fit: new unsafe rows the old forest blocked
         self.obs_dim = obs_dim
         self.n_actions = n_actions
         self.action_dim = action_dim
@@ -38,13 +93,16 @@ class AdaptiveShield:
         self.seed = seed
         self.max_depth = max_depth
         self.n_jobs = n_jobs
-        self.n_features = obs_dim if self.discrete else obs_dim + action_dim
+        self.n_features = obs_dim + (action_dim if not self.discrete else n_actions if binary_actions else 0)
         names = list(feature_names) if feature_names else [f"obs[{i}]" for i in range(obs_dim)]
         if not self.discrete and len(names) == obs_dim:
             names += [f"action[{i}]" for i in range(action_dim)]
+        if binary_actions and len(names) == obs_dim:
+            names += [f"action=={i}" for i in range(n_actions)]
         self.feature_names = names
         # Output columns of the compiled predictor: one per action (label i+1), or the unsafe label.
-        self.label_columns = list(range(1, n_actions + 1)) if self.discrete else [1]
+        self.label_columns = list(range(1, n_actions + 1)) if self.discrete and not binary_actions else [1]
+        self.relabel = self.discrete and not binary_actions
         self._rng = np.random.default_rng(seed)
         self._safe_x = np.zeros((memory_cap, self.n_features), np.float32)
         self._safe_seen = 0  # safe samples offered to the reservoir so far
@@ -62,8 +120,10 @@ class AdaptiveShield:
     # -- memory ---------------------------------------------------------------------------------
     def features(self, obs, actions) -> np.ndarray:
         obs = np.asarray(obs, np.float32).reshape(-1, self.obs_dim)
-        if self.discrete:
+        if self.relabel:
             return obs
+        if self.discrete:
+            return one_hot_features(obs, np.asarray(actions, np.int64).reshape(-1), self.n_actions)
         return np.concatenate([obs, np.asarray(actions, np.float32).reshape(-1, self.action_dim)], axis=1)
 
     def record(self, obs, actions, unsafe) -> None:
@@ -72,7 +132,7 @@ class AdaptiveShield:
         unsafe = np.asarray(unsafe, bool).reshape(-1)
         if unsafe.any():
             xu = x[unsafe]
-            yu = np.asarray(actions).reshape(-1)[unsafe].astype(np.int64) + 1 if self.discrete else np.ones(len(xu), np.int64)
+            yu = np.asarray(actions).reshape(-1)[unsafe].astype(np.int64) + 1 if self.relabel else np.ones(len(xu), np.int64)
             need = self._n_unsafe + len(xu)
             if need > len(self._unsafe_x):
                 size = max(need, 2 * len(self._unsafe_x))
@@ -90,6 +150,23 @@ class AdaptiveShield:
             keep = slot < self.memory_cap
             self._safe_x[slot[keep]] = xs[keep]
             self._safe_seen += len(xs)
+
+    def record_steps(self, obs, actions, failed, dones) -> None:
+        """Add a time-major block of executed steps, (T, E, ...) arrays, in the order they happened.
+        H = 1: each step labelled by its own next state (Algo 1 lines 20 / 24), exactly `record`.
+        H > 1: labelled by `multi_step_labels`; the last H - 1 steps wait for the next block."""
+        failed, dones = np.asarray(failed, bool), np.asarray(dones, bool)
+        if self.label_horizon == 1:
+            self.record(obs, actions, failed)
+            return
+        block = {"obs": np.asarray(obs, np.float32), "actions": np.asarray(actions), "failed": failed, "dones": dones}
+        if self._pending is not None:
+            block = {k: np.concatenate([self._pending[k], v]) for k, v in block.items()}
+        labels = multi_step_labels(block["failed"], block["dones"], self.label_horizon)
+        cut = max(len(labels) - (self.label_horizon - 1), 0)
+        if cut:
+            self.record(block["obs"][:cut], block["actions"][:cut], labels[:cut])
+        self._pending = {k: v[cut:] for k, v in block.items()}
 
     @property
     def n_safe(self) -> int:
@@ -117,6 +194,7 @@ class AdaptiveShield:
         start = time.perf_counter()
         fitted = False
         if self._n_unsafe > 0:
+            self._recall()
             x, y = self.memory()
             forest = RandomForestClassifier(n_estimators=self.n_estimators, max_depth=self.max_depth,
                                             random_state=self.seed + self.n_fits, n_jobs=self.n_jobs)
@@ -131,11 +209,25 @@ class AdaptiveShield:
                 "safe_seen": self._safe_seen, "seconds": time.perf_counter() - start,
                 "node_capacity": node_cap, "depth_capacity": depth_cap}
 
+    def _recall(self) -> None:
+        """Diagnostic: of the unsafe rows recorded since the last fit, how many the current forest
+        already blocks (P > epsilon). sklearn's own predict_proba: the query shape varies, and a
+        compiled call would recompile."""
+        x_new = self._unsafe_x[self.unsafe_at_fit:self._n_unsafe]
+        y_new = self._unsafe_y[self.unsafe_at_fit:self._n_unsafe]
+        self.recall_rows, self.recall_hits = len(x_new), 0
+        if self.forest is None or not len(x_new):
+            return
+        proba = self.forest.predict_proba(x_new)
+        col_of = {int(c): k for k, c in enumerate(self.forest.classes_)}
+        p = np.array([proba[i, col_of[int(y)]] if int(y) in col_of else 0.0 for i, y in enumerate(y_new)])
+        self.recall_hits = int((p > self.epsilon).sum())
+
     # -- queries ----------------------------------------------------------------------------------
     def unsafe_prob(self, obs, actions) -> np.ndarray:
         """P(unsafe) for each (s, a) row through the compiled predictor."""
         obs = np.asarray(obs, np.float32).reshape(-1, self.obs_dim)
-        if self.discrete:
+        if self.relabel:
             probs = np.asarray(self._predict(self.arrays, jnp.asarray(obs)))
             return probs[np.arange(len(obs)), np.asarray(actions, np.int64).reshape(-1)]
         return np.asarray(self._predict(self.arrays, jnp.asarray(self.features(obs, actions))))[:, 0]
@@ -151,7 +243,7 @@ class AdaptiveShield:
         if self.forest is None:
             return "# no forest fitted yet (no unsafe sample seen): every action is allowed\n"
         classes = [int(c) for c in self.forest.classes_]
-        what = {c: (f"action {c - 1} is unsafe" if self.discrete else "unsafe") for c in classes if c}
+        what = {c: (f"action {c - 1} is unsafe" if self.relabel else "unsafe") for c in classes if c}
         out = [f"# {len(self.forest.estimators_)} trees, epsilon = {self.epsilon}; "
                f"fitted on {self.n_safe} safe + {self._n_unsafe} unsafe samples",
                "# an action is blocked when the mean P(unsafe) over the trees exceeds epsilon"]
@@ -198,6 +290,9 @@ class AdaptiveShield:
 
     def __setstate__(self, state):
         node_cap, depth_cap = state.pop("capacities", (64, 8))
+        # Shields pickled before the binary discrete shield and multi-step labels existed.
+        state = {"binary_actions": False, "label_horizon": 1, "_pending": None, "recall_hits": 0, "recall_rows": 0,
+                 "relabel": state.get("discrete", False) and not state.get("binary_actions", False), **state}
         self.__dict__.update(state)
         self._predict = jax.jit(partial(forest_predict, n_trees=self.n_estimators))
         self.arrays = export_forest(self.forest, self.label_columns, self.n_estimators, node_cap, depth_cap)

@@ -380,7 +380,10 @@ def progress(total: int, quiet: bool, desc: str):
 
 # PSPO's own columns (the PSPO scripts and their ablations write them; baselines leave them out).
 SHIELD_COLUMNS = ["blocked_candidates", "fallbacks", "unsafe_buffer_size", "shield_memory",
-                  "shield_unsafe_samples", "shield_fits", "shield_fit_seconds"]
+                  "shield_unsafe_samples", "shield_fits", "shield_fit_seconds",
+                  # diagnostics: steps executed on a later candidate, failures at a fallback step and within
+                  # 5 steps of a substitution, and the share of new unsafe rows the old forest blocked at a refit
+                  "substituted_steps", "fallback_failures", "substitute_failures", "shield_recall"]
 PPO_COLUMNS = ["policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"]
 AUX_COLUMNS = ["aux_loss", "aux_kl", "distill_loss", "distill_kl_ub", "distill_kl_eb"]
 
