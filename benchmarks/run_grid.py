@@ -32,7 +32,9 @@ Exit status: 0 every run finished; 1 some run failed (its log.txt is quoted); 2 
 
 Algorithms: pspo (pspo_discrete.py / pspo_continuous.py by action space), ppo (the same script with
 --no-shield --no-aux: the paper's BASE1), shield_only (--no-aux), aux_only (--no-shield), vpg
-(baselines/vpg_*.py, BASE3), sac (baselines/sac_continuous.py, BASE2, continuous envs only).
+(baselines/vpg_*.py, BASE3), sac (baselines/sac_continuous.py, BASE2, continuous envs only), pspo_plus
+(the PSPO scripts with --variant plus). Grid `plus`: pspo_plus on every env, and on LunarLanderContinuous
+pspo and pspo_plus with --epsilon 0.85 (the README's command).
 Every invocation (except --dry-run) is appended to `<root>/grid_commands.jsonl`, which
 benchmarks/report.py quotes and uses to list the runs that are still missing.
 """
@@ -69,6 +71,7 @@ ALGOS = {
     "aux_only": ("pspo_discrete.py", "pspo_continuous.py", ("--no-shield",)),
     "vpg": ("baselines/vpg_discrete.py", "baselines/vpg_continuous.py", ()),  # BASE3
     "sac": (None, "baselines/sac_continuous.py", ()),  # BASE2
+    "pspo_plus": ("pspo_discrete.py", "pspo_continuous.py", ("--variant", "plus")),  # PSPO+ (README)
 }
 
 EPS_SWEEP = ("0.5", "0.7", "0.8", "0.9", "1.0")  # Fig. 3 of the paper, InvertedPendulum
@@ -78,6 +81,9 @@ GRIDS = {
     "table2": [(a, e, ()) for a in ("pspo", "ppo", "vpg", "sac") for e in PAPER_ENVS],
     "ablations": [(a, e, ()) for a in ("shield_only", "aux_only") for e in PAPER_ENVS],
     "eps_sweep": [("pspo", "InvertedPendulum-v2", ("--epsilon", x)) for x in EPS_SWEEP],
+    # PSPO+ on every env, and the README's LunarLanderContinuous command in both forms
+    "plus": [("pspo_plus", e, ()) for e in PAPER_ENVS] + [(a, "LunarLanderContinuous-v2", ("--epsilon", "0.85"))
+                                                         for a in ("pspo", "pspo_plus")],
 }
 
 # Flags the runner sets itself (or that would break the layout); not accepted in --flags/--variant.
