@@ -339,6 +339,23 @@ def ppo_policy_loss(logp, old_logp, adv, entropy, mask, clip_coef, ent_coef):
     return pg_loss - ent_coef * ent, (pg_loss, ent, approx_kl, clip_fraction)
 
 
+def substitute_batch(batch, mode, proposal_logp=None):
+    """beyond the paper: the PPO batch with its substituted steps (a later candidate than the first was
+    executed, `batch["substituted"]` = 1) treated per `mode`. 'drop': masked out of the policy loss;
+    'penalty': the blocked first candidate (`proposal`, log-prob `proposal_logp` under the actor that
+    proposed it) in their place, with advantage PENALTY - V(s), a one-step terminal (Recovery RL).
+    Advantages are normalised over the rows the loss keeps. Returns the policy phase's batch + `mask`."""
+    sub = batch["substituted"]
+    adv, mask = batch["adv"], (1.0 - sub) if mode == "drop" else jnp.ones_like(sub)
+    if mode == "penalty":
+        batch = dict(batch, actions=jnp.where(sub[:, None] > 0, batch["proposal"], batch["actions"]),
+                     logp=jnp.where(sub > 0, proposal_logp, batch["logp"]))
+        adv = jnp.where(sub > 0, batch["penalty"] - batch["values"], adv)
+    mean = masked_mean(adv, mask)
+    adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
+    return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask}
+
+
 def minibatch_scan(state, data, key, epochs, num_minibatches, step):
     """`epochs` shuffled passes over `data` (a pytree of (N, ...) arrays) in `num_minibatches`
     minibatches, applying `step(state, minibatch) -> (state, metrics)`; returns the mean metrics."""
@@ -424,26 +441,14 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
         if args.substitute_update == "paper":
             batch = dict(batch, adv=(batch["adv"] - batch["adv"].mean()) / (batch["adv"].std() + 1e-8))
-        else:
-            batch = substitute_rows(actor_state.params, batch)
+        else:  # beyond the paper: substituted steps dropped, or replaced by their blocked proposal
+            proposal_logp = None
+            if args.substitute_update == "penalty":
+                proposal_logp, _ = log_prob_entropy(actor_state.params, batch["obs"], batch["proposal"])
+            batch = substitute_batch(batch, args.substitute_update, proposal_logp)
         (actor_state, critic_state), key, m = minibatch_scan(
             (actor_state, critic_state), batch, key, args.update_epochs, args.num_minibatches, step)
         return actor_state, critic_state, key, m
-
-    def substitute_rows(actor_params, batch):
-        """beyond the paper: the policy loss on substituted steps (executed a later candidate). 'drop': masked
-        out; 'penalty': the blocked first candidate (as sampled) in their place, advantage PENALTY - V(s),
-        old log-prob from the actor that proposed it. Advantages normalised over the rows the loss keeps."""
-        sub = batch["substituted"]
-        adv, mask = batch["adv"], (1.0 - sub) if args.substitute_update == "drop" else jnp.ones_like(sub)
-        if args.substitute_update == "penalty":
-            proposal_logp, _ = log_prob_entropy(actor_params, batch["obs"], batch["proposal"])
-            batch = dict(batch, actions=jnp.where(sub[:, None] > 0, batch["proposal"], batch["actions"]),
-                         logp=jnp.where(sub > 0, proposal_logp, batch["logp"]))
-            adv = jnp.where(sub > 0, batch["penalty"] - batch["values"], adv)
-        mean = masked_mean(adv, mask)
-        adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
-        return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask}
 
     def aux_phase(snapshot, critic_params, eb, ub, penalty, key):
         """Algo 1 L34-38 (GUIDE 1.9): pi_aux starts as a copy of the actor and is trained with the

@@ -1,0 +1,185 @@
+"""The options beyond the paper (PSPO+) on tiny hand-checkable cases: which (s, a) get multi-step
+labels, the binary discrete shield's features and probabilities, which rows enter the PPO loss, the
+fallback choice, the diagnostics, and how --variant resolves against explicit flags."""
+
+import numpy as np
+import jax.numpy as jnp
+import pytest
+from sklearn.ensemble import RandomForestClassifier
+
+import pspo_continuous as pc
+import pspo_discrete as pd
+from shield import AdaptiveShield, all_action_rows, failures_after, multi_step_labels, one_hot_features
+from shield.runs import parse
+
+
+# -- multi-step labels ------------------------------------------------------------------------------
+def test_multi_step_labels_mark_the_h_steps_of_the_failing_episode_only():
+    T, E = 8, 3
+    failed = np.zeros((T, E), bool)
+    dones = np.zeros((T, E), bool)
+    failed[5, 0] = dones[5, 0] = True  # env 0: a failure at 5 -> 3, 4, 5 with H = 3
+    dones[2, 1] = True                  # env 1: a time-limit end at 2, a failure at 3 -> only 3
+    failed[3, 1] = dones[3, 1] = True
+    failed[1, 2] = dones[1, 2] = True   # env 2: a failure at 1 reaches back to 0 only
+    labels = multi_step_labels(failed, dones, 3)
+    expected = np.zeros((T, E), bool)
+    expected[3:6, 0] = True
+    expected[3, 1] = True
+    expected[0:2, 2] = True
+    np.testing.assert_array_equal(labels, expected)
+    np.testing.assert_array_equal(multi_step_labels(failed, dones, 1), failed)
+
+
+def _shield(**kw):
+    return AdaptiveShield(2, n_actions=2, epsilon=0.5, n_estimators=5, memory_cap=100, seed=0, **kw)
+
+
+def test_record_steps_holds_back_the_last_h_minus_1_steps_until_their_labels_are_final():
+    rng = np.random.default_rng(0)
+    T, E, H = 9, 2, 4
+    obs = rng.normal(size=(T, E, 2)).astype(np.float32)
+    actions = rng.integers(0, 2, size=(T, E))
+    failed = np.zeros((T, E), bool)
+    failed[6, 0] = True  # reaches back to step 3, across the block boundary at 5
+    dones = failed.copy()
+    split = _shield(label_horizon=H)
+    split.record_steps(obs[:5], actions[:5], failed[:5], dones[:5])
+    assert split.n_unsafe == 0 and split.n_safe == 2 * (5 - (H - 1))  # steps 3, 4 wait: 6 will reach them
+    split.record_steps(obs[5:], actions[5:], failed[5:], dones[5:])
+    assert split.n_unsafe == 3  # steps 3, 4, 5 of env 0; the failure at 6 is among the last H - 1 held back
+    more = np.zeros((H - 1, E), bool)
+    split.record_steps(np.zeros((H - 1, E, 2), np.float32), np.zeros((H - 1, E), int), more, more)
+    # Now every step up to T - 1 is recorded: the unsafe rows are env 0's steps 3..6, labelled action + 1.
+    x, y = split.memory()
+    unsafe = y > 0
+    assert unsafe.sum() == 4
+    np.testing.assert_array_equal(np.sort(x[unsafe][:, 0]), np.sort(obs[3:7, 0, 0]))
+    np.testing.assert_array_equal(np.sort(y[unsafe]), np.sort(actions[3:7, 0] + 1))
+    assert split.n_safe == E * T - 4
+    # H = 1 records exactly what `record` does, nothing held back.
+    one, direct = _shield(), _shield()
+    one.record_steps(obs, actions, failed, dones)
+    direct.record(obs.reshape(-1, 2), actions.reshape(-1), failed.reshape(-1))
+    for a, b in zip(one.memory(), direct.memory()):
+        np.testing.assert_array_equal(a, b)
+
+
+# -- the binary discrete shield -------------------------------------------------------------------------
+def test_binary_shield_features_are_observation_and_one_hot_action():
+    obs = np.array([[0.5, -1.0], [2.0, 3.0]], np.float32)
+    np.testing.assert_array_equal(one_hot_features(obs, np.array([1, 0]), 3),
+                                  [[0.5, -1.0, 0, 1, 0], [2.0, 3.0, 1, 0, 0]])
+    rows = np.asarray(all_action_rows(jnp.asarray(obs), 2))
+    np.testing.assert_array_equal(rows, [[0.5, -1.0, 1, 0], [0.5, -1.0, 0, 1], [2.0, 3.0, 1, 0], [2.0, 3.0, 0, 1]])
+
+
+def test_binary_shield_probabilities_match_sklearn_on_one_hot_rows():
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(400, 2)).astype(np.float32)
+    actions = rng.integers(0, 2, size=400)
+    unsafe = (obs[:, 0] > 0.5) & (actions == 1)  # only action 1 is unsafe, only on the right
+    shield = _shield(binary_actions=True)
+    shield.record(obs, actions, unsafe)
+    shield.fit()
+    x = np.concatenate([obs, np.eye(2, dtype=np.float32)[actions]], axis=1)
+    reference = RandomForestClassifier(n_estimators=5, random_state=0, n_jobs=2).fit(
+        *shield.memory()).predict_proba(x)[:, 1]
+    np.testing.assert_allclose(shield.unsafe_prob(obs, actions), reference, atol=1e-6)
+    # The script's query: P(unsafe) of every action of every state, through the compiled predictor.
+    p = np.asarray(pd.forest_predict(shield.arrays, all_action_rows(jnp.asarray(obs), 2), 5)).reshape(400, 2)
+    np.testing.assert_allclose(p[np.arange(400), actions], reference, atol=1e-6)
+    assert p[obs[:, 0] > 1.0, 1].min() > 0.5 and p[:, 0].max() < 0.5
+
+
+def test_shield_recall_counts_new_unsafe_rows_the_previous_forest_blocked():
+    shield = AdaptiveShield(1, action_dim=1, epsilon=0.5, n_estimators=5, memory_cap=100, seed=0)
+    obs = np.linspace(-1, 1, 200, dtype=np.float32)[:, None]
+    act = np.zeros((200, 1), np.float32)
+    shield.record(obs, act, obs[:, 0] > 0.8)
+    shield.fit()
+    assert (shield.recall_hits, shield.recall_rows) == (0, 20)  # no forest before the first fit
+    new_obs = np.array([[0.95], [0.9], [-0.9]], np.float32)
+    expected = int((shield.forest.predict_proba(np.concatenate([new_obs, np.zeros((3, 1))], 1))[:, 1] > 0.5).sum())
+    shield.record(new_obs, np.zeros((3, 1), np.float32), np.ones(3, bool))
+    shield.fit()
+    assert shield.recall_rows == 3 and shield.recall_hits == expected == 2
+
+
+# -- which rows enter the PPO loss -----------------------------------------------------------------------
+def _batch(discrete):
+    actions = jnp.array([0, 1, 1, 0]) if discrete else jnp.array([[0.1], [0.2], [0.3], [0.4]])
+    proposal = jnp.array([1, 0, 0, 1]) if discrete else jnp.array([[-1.0], [-2.0], [-3.0], [-4.0]])
+    return {"obs": jnp.zeros((4, 2)), "actions": actions, "logp": jnp.array([-0.1, -0.2, -0.3, -0.4]),
+            "adv": jnp.array([1.0, -1.0, 3.0, 5.0]), "returns": jnp.zeros(4), "substituted": jnp.array([0.0, 1.0, 0.0, 1.0]),
+            "proposal": proposal, "values": jnp.array([2.0, 4.0, 6.0, 8.0]), "penalty": jnp.float32(-10.0)}
+
+
+@pytest.mark.parametrize("module,discrete", [(pd, True), (pc, False)])
+def test_drop_masks_the_substituted_rows_and_normalises_over_the_rest(module, discrete):
+    out = module.substitute_batch(_batch(discrete), "drop")
+    np.testing.assert_array_equal(out["mask"], [1, 0, 1, 0])
+    kept = np.array([1.0, 3.0])  # rows 0 and 2
+    np.testing.assert_allclose(np.asarray(out["adv"])[[0, 2]], (kept - kept.mean()) / kept.std(), atol=1e-6)
+    np.testing.assert_array_equal(out["actions"], _batch(discrete)["actions"])
+
+
+@pytest.mark.parametrize("module,discrete", [(pd, True), (pc, False)])
+def test_penalty_trains_the_blocked_proposal_with_penalty_minus_value(module, discrete):
+    b = _batch(discrete)
+    out = module.substitute_batch(b, "penalty", jnp.array([-5.0, -6.0, -7.0, -8.0]))
+    np.testing.assert_array_equal(out["mask"], [1, 1, 1, 1])
+    expected_actions = np.asarray(b["actions"]).copy()
+    expected_actions[[1, 3]] = np.asarray(b["proposal"])[[1, 3]]
+    np.testing.assert_array_equal(out["actions"], expected_actions)
+    np.testing.assert_allclose(out["logp"], [-0.1, -6.0, -0.3, -8.0])
+    raw = np.array([1.0, -10.0 - 4.0, 3.0, -10.0 - 8.0])
+    np.testing.assert_allclose(out["adv"], (raw - raw.mean()) / raw.std(), atol=1e-6)
+
+
+# -- the fallback choice and the diagnostics -----------------------------------------------------------
+@pytest.mark.parametrize("module", [pd, pc])
+def test_fallback_lowest_executes_the_least_unsafe_candidate(module):
+    p = jnp.array([[0.9, 0.95, 0.92], [0.9, 0.2, 0.95]])
+    idx, blocked, fallback = module.first_allowed(p, 0.5, "lowest")
+    np.testing.assert_array_equal(idx, [0, 1])
+    np.testing.assert_array_equal(fallback, [True, False])
+    np.testing.assert_array_equal(blocked, [[True, True, True], [True, False, False]])
+    p = jnp.array([[0.9, 0.6, 0.95]])
+    assert int(module.first_allowed(p, 0.5, "lowest")[0][0]) == 1
+    assert int(module.first_allowed(p, 0.5)[0][0]) == 0  # the paper: the first
+
+
+def test_failures_after_counts_failures_within_the_window_of_the_same_episode():
+    T, E = 10, 2
+    flags, failed, dones = (np.zeros((T, E), bool) for _ in range(3))
+    flags[1, 0] = True
+    failed[5, 0] = dones[5, 0] = True   # 4 steps later: counted (window 5)
+    flags[0, 1] = True
+    dones[2, 1] = True                  # episode ends: the later failure is another episode's
+    failed[3, 1] = dones[3, 1] = True
+    flags[8, 1] = True                  # carried into the next block
+    since = np.full(E, 10**9)
+    count, since = failures_after(flags, failed, dones, 5, since)
+    assert count == 1
+    nxt_failed = np.zeros((3, E), bool)
+    nxt_failed[2, 1] = True             # 4 steps after the flag at 8 (steps 9, 10, 11, 12): counted
+    count, _ = failures_after(np.zeros((3, E), bool), nxt_failed, nxt_failed, 5, since)
+    assert count == 1
+
+
+# -- --variant ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("module,script,env", [(pd, "pspo_discrete", "LunarLander-v2"),
+                                               (pc, "pspo_continuous", "LunarLanderContinuous-v2")])
+def test_variant_sets_its_options_and_explicit_flags_override(module, script, env, tmp_path):
+    paper = parse(module.Args, script, module.validate, ["--env-id", env, "--output-dir", str(tmp_path)])[0]
+    assert (paper.substitute_update, paper.label_horizon, paper.fallback, paper.distill_ub_weight) == (
+        "paper", 1, "first", "once")
+    assert paper.epsilon == (0.85 if env == "LunarLander-v2" else 1.0)  # Table 1
+    plus = parse(module.Args, script, module.validate, ["--env-id", env, "--variant", "plus", "--output-dir", str(tmp_path)])[0]
+    for name, value in module.VARIANTS["plus"].items():
+        assert getattr(plus, name) == value
+    mixed = parse(module.Args, script, module.validate, ["--env-id", env, "--variant", "plus", "--epsilon", "0.6",
+                                                         "--label-horizon", "1", "--output-dir", str(tmp_path)])[0]
+    assert mixed.epsilon == 0.6 and mixed.label_horizon == 1
+    assert mixed.substitute_update == module.VARIANTS["plus"]["substitute_update"]
