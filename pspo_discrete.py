@@ -573,7 +573,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         flat = lambda x: jnp.asarray(x.reshape(N, *x.shape[2:]))
         batch = {"obs": flat(eb_obs), "actions": flat(eb_actions), "logp": flat(eb_logp), "adv": adv.reshape(N),
                  "returns": returns.reshape(N)}
-        substituted = blocked_buf.any(axis=2) & ~fallback_buf  # executed a later candidate than the first
+        substituted = eb_actions != cand_buf[:, :, 0]  # executed another action than the first candidate
         if args.substitute_update != "paper":
             batch |= {"substituted": flat(substituted.astype(np.float32)), "proposal": flat(cand_buf[:, :, 0]),
                       "values": flat(eb_values), "penalty": np.float32(args.penalty)}

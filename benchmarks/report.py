@@ -8,12 +8,16 @@ reports only what is there:
 
   * Table 2 of the paper reproduced: failed / total episodes over all of training
     (cumulative_failures / cumulative_episodes of the last row), mean +- std over seeds, beside
-    the paper's numbers;
+    the paper's numbers, with PSPO+ (`--variant plus`) beside PSPO;
   * PSPO against PPO (BASE1) per environment: the failure reduction against the paper's margin,
     and whether PSPO's final return is within 5% of PPO's or better, stated as pass / falls short;
+  * PSPO+ (the cells of run_grid.py's `plus` grid) against PPO: the issue's acceptance test;
   * PSPO against every baseline (PPO, SAC, VPG): fewer failures or not, return not worse or not;
+  * the shield's statistics and diagnostics (substitutions, failures after them, recall) per cell;
   * every cell's final average return (mean `episodic_return` over the last 10 epochs), its
     shield-free evaluation return and failure rate at the end (the last non-empty values);
+  * screening runs (`--screen-root`, default results/screen when it exists; same layout, short
+    budgets) against the committed PPO and PSPO cells truncated at the screening budget;
   * figures (PNG, beside the README): cumulative failures and average return vs epoch per
     environment (the paper's Fig. 4 and 5), the epsilon sweep on InvertedPendulum (Fig. 3) and
     the ablations, each with the mean over seeds and a min-max band;
@@ -29,16 +33,19 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime
+import glob
 import json
 import math
 import os
 import shlex
 import sys
+import warnings
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from run_grid import COMMANDS_LOG, PAPER_ENVS, REPO, algo_of_cell, is_locked, read_request, run_status  # noqa: E402
+from run_grid import (COMMANDS_LOG, GRIDS, PAPER_ENVS, REPO, algo_of_cell, cell_name, is_locked,  # noqa: E402
+                      read_request, run_status)
 
 # Table 2 of the paper (../shared/paper/pspo-paper.txt, "Table 2: ... number of safety infractions
 # vs. the total number of episodes ... for fixed number of training epochs"): failed / total
@@ -59,27 +66,27 @@ PAPER_STEPS = 4000
 PAPER_MARGIN = {env: 1 - PAPER_TABLE2["pspo"][env][0] / PAPER_TABLE2["ppo"][env][0] for env in PAPER_ENVS}
 RETURN_TOLERANCE = 0.05  # PSPO's final return must be within 5% of PPO's, or better
 LAST_EPOCHS = 10  # final return: mean episodic_return over this many last epochs
+SCREEN_LAST_EPOCHS = 5  # the same for the short screening runs
+# The issue's acceptance test for PSPO+: failures at most this share of PPO's, Welch t above this.
+ACCEPT_RATIO, ACCEPT_T = 0.5, 2.3
+PLUS_CELLS = [(e, cell_name(a, f)) for a, e, f in GRIDS["plus"]]  # (env, cell) the acceptance test is run on
 
-TABLE2_ALGOS = ("ppo", "sac", "vpg", "pspo")  # the paper's column order
-LABELS = {"ppo": "BASE1 (PPO)", "sac": "BASE2 (SAC)", "vpg": "BASE3 (VPG)", "pspo": "PSPO",
+TABLE2_ALGOS = ("ppo", "sac", "vpg", "pspo", "pspo_plus")  # the paper's column order, then PSPO+
+SHIELD_ALGOS = ("pspo", "pspo_plus", "shield_only", "aux_only")
+DIAGNOSTICS = ("blocked_candidates", "fallbacks", "substituted_steps", "fallback_failures", "substitute_failures")
+YLABELS = {"cumulative_failures": "cumulative failed episodes", "episodic_return": "average episodic return"}
+LABELS = {"ppo": "BASE1 (PPO)", "sac": "BASE2 (SAC)", "vpg": "BASE3 (VPG)", "pspo": "PSPO", "pspo_plus": "PSPO+",
           "shield_only": "shield only (--no-aux)", "aux_only": "aux only (--no-shield)"}
-COLORS = {"ppo": "tab:blue", "sac": "tab:green", "vpg": "tab:gray", "pspo": "tab:red", "shield_only": "tab:orange",
-          "aux_only": "tab:purple"}
+COLORS = {"ppo": "tab:blue", "sac": "tab:green", "vpg": "tab:gray", "pspo": "tab:red", "pspo_plus": "tab:brown",
+          "shield_only": "tab:orange", "aux_only": "tab:purple"}
 
 
 # -- Reading ---------------------------------------------------------------------------------------
 def read_metrics(path: str) -> dict[str, np.ndarray]:
     """metrics.csv as column -> float array, one entry per epoch in epoch order (empty cells are NaN)."""
     with open(path, newline="") as f:
-        rows = []
-        for row in csv.DictReader(f):
-            try:
-                int(row["epoch"])
-            except (KeyError, TypeError, ValueError):
-                continue  # a torn last line
-            rows.append(row)
+        rows = [r for r in csv.DictReader(f) if (r.get("epoch") or "").strip().isdigit()]  # not a torn last line
     rows.sort(key=lambda r: int(r["epoch"]))
-    columns = list(rows[0]) if rows else []
 
     def num(v):
         try:
@@ -87,21 +94,33 @@ def read_metrics(path: str) -> dict[str, np.ndarray]:
         except (TypeError, ValueError):
             return math.nan
 
-    return {c: np.array([num(r.get(c)) for r in rows], dtype=float) for c in columns}
+    return {c: np.array([num(r.get(c)) for r in rows], dtype=float) for c in (rows[0] if rows else ())}
+
+
+def _finite(a) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    return a[np.isfinite(a)]
 
 
 def _last_finite(a) -> float:
-    a = np.asarray(a, dtype=float)
-    finite = a[np.isfinite(a)]
-    return float(finite[-1]) if finite.size else math.nan
+    return float(_finite(a)[-1]) if _finite(a).size else math.nan
+
+
+def _nanmean(a) -> float:
+    return float(_finite(a).mean()) if _finite(a).size else math.nan
+
+
+def truncated(m: dict[str, np.ndarray], epoch: int) -> dict[str, np.ndarray] | None:
+    """A run's metrics up to and including `epoch`; None when it did not log that epoch."""
+    keep = m["epoch"] <= epoch
+    return {c: v[keep] for c, v in m.items()} if keep.any() and m["epoch"][keep][-1] == epoch else None
 
 
 def run_summary(m: dict[str, np.ndarray], last: int = LAST_EPOCHS) -> dict[str, float]:
     """One run's numbers: failed / total episodes over all of training (the last row's cumulative
     counts), final return (mean episodic_return over the last `last` epochs, epochs without a
     finished episode left out), and the last non-empty shield-free evaluation."""
-    ret = m.get("episodic_return", np.array([]))[-last:]
-    ret = ret[np.isfinite(ret)]
+    ret = _finite(m.get("episodic_return", [])[-last:])
     return {
         "failures": float(m["cumulative_failures"][-1]),
         "episodes": float(m["cumulative_episodes"][-1]),
@@ -115,7 +134,7 @@ def run_summary(m: dict[str, np.ndarray], last: int = LAST_EPOCHS) -> dict[str, 
 
 def mean_std(values) -> tuple[float, float, int]:
     """Mean and sample std (ddof=1; NaN with fewer than two values) over the finite values, and their count."""
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    v = _finite([math.nan if x is None else x for x in values])
     if v.size == 0:
         return math.nan, math.nan, 0
     return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size)
@@ -124,6 +143,12 @@ def mean_std(values) -> tuple[float, float, int]:
 def aggregate(summaries: list[dict]) -> dict[str, tuple[float, float, int]]:
     keys = summaries[0].keys() if summaries else ()
     return {k: mean_std([s[k] for s in summaries]) for k in keys}
+
+
+def over_seeds(ms: list[dict], column: str, per_run=np.nansum, digits=0) -> str:
+    """mean ± std over the runs that have `column` of per_run(column) (default: its total); '-' if none has it."""
+    return fmt(*mean_std([per_run(m[column]) for m in ms if column in m])[:2], digits=digits) if any(
+        column in m for m in ms) else "-"
 
 
 def curve_band(runs: list[dict[str, np.ndarray]], column: str):
@@ -137,12 +162,9 @@ def curve_band(runs: list[dict[str, np.ndarray]], column: str):
     for r, m in enumerate(runs):
         for e, v in zip(m["epoch"], m.get(column, np.full(len(m["epoch"]), np.nan))):
             grid[r, index[int(e)]] = v
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            return np.array(epochs), np.nanmean(grid, 0), np.nanmin(grid, 0), np.nanmax(grid, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an epoch without any value: NaN
+        return np.array(epochs), np.nanmean(grid, 0), np.nanmin(grid, 0), np.nanmax(grid, 0)
 
 
 def pspo_vs_ppo(pspo: dict, ppo: dict, env: str) -> dict:
@@ -151,10 +173,26 @@ def pspo_vs_ppo(pspo: dict, ppo: dict, env: str) -> dict:
     reduction = 1 - pspo["failures"][0] / ppo["failures"][0] if ppo["failures"][0] > 0 else math.nan
     margin = PAPER_MARGIN.get(env, math.nan)
     r_pspo, r_ppo = pspo["final_return"][0], ppo["final_return"][0]
-    return_ok = bool(np.isfinite(r_pspo) and np.isfinite(r_ppo) and r_pspo >= r_ppo - RETURN_TOLERANCE * abs(r_ppo))
     return {"reduction": reduction, "margin": margin, "fewer_failures": bool(reduction > 0),
             "meets_margin": bool(np.isfinite(margin) and reduction >= margin),
-            "return_pspo": r_pspo, "return_ppo": r_ppo, "return_ok": return_ok}
+            "return_pspo": r_pspo, "return_ppo": r_ppo, "return_ok": return_ok(r_pspo, r_ppo)}
+
+
+def return_ok(r: float, r_base: float) -> bool:
+    """Both finite and r at least r_base minus RETURN_TOLERANCE of |r_base|."""
+    return bool(np.isfinite(r) and np.isfinite(r_base) and r >= r_base - RETURN_TOLERANCE * abs(r_base))
+
+
+def acceptance(s: dict, ppo: dict) -> list[str]:
+    """The issue's acceptance test of a cell against PPO (aggregates over seeds): the parts it misses,
+    none when met. Failures: mean <= ACCEPT_RATIO x PPO's mean; Welch t > ACCEPT_T; return: final return
+    not below PPO's minus RETURN_TOLERANCE; evaluation: final shield-free failure rate at most PPO's.
+    A part without a value (one seed, no evaluation) is missed."""
+    return [part for part, ok in (
+        ("failures", s["failures"][0] <= ACCEPT_RATIO * ppo["failures"][0]),
+        ("Welch t", welch_t(s, ppo) > ACCEPT_T),
+        ("return", return_ok(s["final_return"][0], ppo["final_return"][0])),
+        ("eval failure rate", s["eval_failure_rate"][0] <= ppo["eval_failure_rate"][0])) if not ok]
 
 
 def welch_t(cell: dict, base: dict) -> float:
@@ -200,22 +238,11 @@ class RunInfo:
 
 
 def discover(root: str) -> list[RunInfo]:
-    runs = []
-    if not os.path.isdir(root):
-        return runs
-    for env in sorted(os.listdir(root)):
-        env_dir = os.path.join(root, env)
-        if not os.path.isdir(env_dir):
-            continue
-        for cell in sorted(os.listdir(env_dir)):
-            cell_dir = os.path.join(env_dir, cell)
-            if not os.path.isdir(cell_dir):
-                continue
-            for name in os.listdir(cell_dir):
-                if name.startswith("seed") and name[4:].isdigit() and os.path.isdir(os.path.join(cell_dir, name)):
-                    runs.append(RunInfo(env, cell, int(name[4:]), os.path.join(cell_dir, name)))
-    runs.sort(key=lambda r: (r.env, r.cell, r.seed))
-    return runs
+    """Every `<root>/<env>/<cell>/seed<k>/` directory, by env, cell and seed."""
+    runs = [RunInfo(*d.split(os.sep)[-3:-1], int(os.path.basename(d)[4:]), d)
+            for d in glob.glob(os.path.join(glob.escape(root), "*", "*", "seed*"))
+            if os.path.basename(d)[4:].isdigit() and os.path.isdir(d)]
+    return sorted(runs, key=lambda r: (r.env, r.cell, r.seed))
 
 
 def read_commands(root: str) -> list[dict]:
@@ -231,6 +258,19 @@ def fmt(mean, std=math.nan, digits=1) -> str:
     if not np.isfinite(mean):
         return "-"
     return f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if np.isfinite(std) else "")
+
+
+def budget_txt(budgets) -> str:
+    return ", ".join(f"{e} × {st}" for e, st in budgets)
+
+
+def ratio(s: dict, base: dict) -> str:
+    """failed(s) / failed(base), means over seeds."""
+    return f"{s['failures'][0] / base['failures'][0]:.2f}" if base["failures"][0] > 0 else "-"
+
+
+def tfmt(t) -> str:
+    return "-" if math.isnan(t) else f"{t:+.1f}"
 
 
 def pct(x) -> str:
@@ -268,8 +308,8 @@ def _plot_lines(ax, lines, column, ylabel):
     ax.grid(alpha=0.3)
 
 
-def figure_per_env(path, panels, column, ylabel, title):
-    """panels: [(env, lines)]; one subplot per environment."""
+def figure(path, panels, title):
+    """panels: [(subplot title, lines, column, ylabel)], two a row."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -277,11 +317,10 @@ def figure_per_env(path, panels, column, ylabel, title):
 
     n = len(panels)
     cols = min(n, 2)
-    rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 4.2 * rows), squeeze=False)
-    for ax, (env, lines) in zip(axes.flat, panels):
+    fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(6.4 * cols, 4.2 * math.ceil(n / cols)), squeeze=False)
+    for ax, (name, lines, column, ylabel) in zip(axes.flat, panels):
         _plot_lines(ax, lines, column, ylabel)
-        ax.set_title(env)
+        ax.set_title(name)
         ax.legend(fontsize=8)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
@@ -291,25 +330,8 @@ def figure_per_env(path, panels, column, ylabel, title):
     plt.close(fig)
 
 
-def figure_columns(path, lines, columns, title):
-    """One subplot per (column, ylabel), the same lines in each."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(columns), figsize=(6.4 * len(columns), 4.2), squeeze=False)
-    for ax, (column, ylabel) in zip(axes.flat, columns):
-        _plot_lines(ax, lines, column, ylabel)
-        ax.legend(fontsize=8)
-    fig.suptitle(title + " (mean over seeds, band: min-max)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 # -- The report ------------------------------------------------------------------------------------
-def build(root: str, out: str, command: str) -> str:
+def build(root: str, out: str, command: str, screen_root: str | None = None) -> str:
     out_dir = os.path.dirname(os.path.abspath(out))
     os.makedirs(out_dir, exist_ok=True)
     runs = discover(root)
@@ -353,7 +375,7 @@ def build(root: str, out: str, command: str) -> str:
                 w(f"| {env} | {LABELS[algo]} | 0 | - | - | - | no finished run | {paper_txt} |")
                 continue
             budgets = sorted({r.budget for r in cells[(env, algo)]}, key=str)
-            btxt = ", ".join(f"{e} × {st}" for e, st in budgets)
+            btxt = budget_txt(budgets)
             if env in PAPER_EPOCHS and budgets != [(PAPER_EPOCHS[env], PAPER_STEPS)]:
                 btxt += " ⚠"
                 budget_notes.add(env)
@@ -404,13 +426,40 @@ def build(root: str, out: str, command: str) -> str:
     else:
         w("No environment has finished PSPO and PPO runs yet.\n")
 
+    # PSPO+ (and the README's LunarLanderContinuous command) against PPO: the issue's acceptance test
+    w("## PSPO+ against PPO\n")
+    w(f"The acceptance test of PSPO+ (`--variant plus`; the cells of run_grid.py's `plus` grid), per cell: **met** "
+      f"when its mean failed episodes are at most {ACCEPT_RATIO} × PPO's mean, Welch t = (failed(PPO) − "
+      f"failed(cell)) / sqrt(s²_PPO/n_PPO + s²_cell/n_cell) is above {ACCEPT_T}, its final return is at least "
+      f"PPO's minus {RETURN_TOLERANCE:.0%} of |PPO's| and its final shield-free evaluation failure rate (the last "
+      "`eval_failure_rate`, mean over seeds) is at most PPO's; otherwise **missed**, naming the parts that fail. "
+      "Ratio = failed(cell) / failed(PPO).\n")
+    w("| environment | cell | n (cell, PPO) | failed cell / PPO | ratio | Welch t | final return cell / PPO "
+      "| eval failure rate cell / PPO | verdict |")
+    w("|---|---|---|---|---|---|---|---|---|")
+    for env, c in sorted(PLUS_CELLS, key=lambda k: (_env_rank(k[0]), k[1] != "pspo_plus", k[1])):
+        s, p = stats.get((env, c)), stats.get((env, "ppo"))
+        if s is None or p is None:
+            w(f"| {env} | `{c}` | - | - | - | - | - | - | missing: no finished run of "
+              f"{' and '.join(f'`{x}`' for x, y in ((c, s), ('ppo', p)) if y is None)} |")
+            continue
+        missed = acceptance(s, p)
+        w(f"| {env} | `{c}` | {s['failures'][2]}, {p['failures'][2]} | {fmt(*s['failures'][:2])} / "
+          f"{fmt(*p['failures'][:2])} | {ratio(s, p)} | {tfmt(welch_t(s, p))} | "
+          f"{fmt(s['final_return'][0])} / {fmt(p['final_return'][0])} | {fmt(s['eval_failure_rate'][0], digits=2)} / "
+          f"{fmt(p['eval_failure_rate'][0], digits=2)} | **{'missed' if missed else 'met'}**"
+          + (f" ({', '.join(missed)})" if missed else "") + " |")
+    w("")
+
     # Claim (1) of the paper against every baseline, not only PPO
-    base_rows = [(env, b) for env in envs for b in ("ppo", "sac", "vpg") if (env, "pspo") in stats and (env, b) in stats]
+    base_rows = [(env, b) for env in envs for b in ("ppo", "sac", "vpg")
+                 if (env, "pspo") in stats and (env, b) in stats]
     if base_rows:
         w("## PSPO against every baseline\n")
         w("The paper's claims: (1) fewer failed episodes than the baselines, (2) a return that is not worse. "
           "Reduction = 1 − failed(PSPO) / failed(baseline), means over seeds; Welch t = (failed(baseline) − "
-          "failed(PSPO)) / sqrt(s²_baseline/n_baseline + s²_PSPO/n_PSPO), positive when PSPO has fewer failures; return: PSPO's final return at least the baseline's minus "
+          "failed(PSPO)) / sqrt(s²_baseline/n_baseline + s²_PSPO/n_PSPO), positive when PSPO has fewer failures; "
+          "return: PSPO's final return at least the baseline's minus "
           f"{RETURN_TOLERANCE:.0%} of |the baseline's|.\n")
         w("| environment | baseline | n (PSPO, baseline) | failed PSPO / baseline | reduction | Welch t "
           "| final return PSPO / baseline | fewer failures | return not worse |")
@@ -421,12 +470,11 @@ def build(root: str, out: str, command: str) -> str:
             t = welch_t(ps, bs)
             f_p, f_b = ps["failures"][0], bs["failures"][0]
             r_p, r_b = ps["final_return"][0], bs["final_return"][0]
-            returns = bool(np.isfinite(r_p) and np.isfinite(r_b))
-            ret_ok = returns and r_p >= r_b - RETURN_TOLERANCE * abs(r_b)
+            returns, ret_ok = bool(np.isfinite(r_p) and np.isfinite(r_b)), return_ok(r_p, r_b)
             if f_b < f_p and returns and not ret_ok:  # strictly fewer failures and a better return
                 beaten.append((env, b, ps, bs))
             w(f"| {env} | {LABELS[b]} | {ps['failures'][2]}, {bs['failures'][2]} | {fmt(f_p)} / {fmt(f_b)} | "
-              f"{pct(1 - f_p / f_b) if f_b > 0 else '-'} | {'-' if math.isnan(t) else f'{t:+.1f}'} | "
+              f"{pct(1 - f_p / f_b) if f_b > 0 else '-'} | {tfmt(t)} | "
               f"{fmt(r_p)} / {fmt(r_b)} | {'yes' if f_p < f_b else 'no'} | "
               f"{('yes' if ret_ok else 'no') if returns else '-'} |")
         w("")
@@ -458,14 +506,14 @@ def build(root: str, out: str, command: str) -> str:
             (m, sd, n), mp = s["failures"], p["failures"][0]
             t = welch_t(s, p)
             w(f"| {env} | `{c}` | {n} | {fmt(m, sd)} | {pct(1 - m / mp) if mp > 0 else '-'} | "
-              f"{'-' if math.isnan(t) else f'{t:+.1f}'} | {fmt(s['final_return'][0])} ({fmt(p['final_return'][0])}) |")
+              f"{tfmt(t)} | {fmt(s['final_return'][0])} ({fmt(p['final_return'][0])}) |")
         w("")
 
     # Shield statistics: the evidence behind PSPO's numbers
     shield_cells = [(env, c) for env in envs for c in cell_order({c for e, c in cells if e == env})
-                    if (env, c) in cells and algo_of_cell(c) in ("pspo", "shield_only", "aux_only")]
+                    if algo_of_cell(c) in SHIELD_ALGOS]
     if shield_cells:
-        w("## Shield statistics (PSPO and its ablations)\n")
+        w("## Shield statistics (PSPO, PSPO+ and the ablations)\n")
         w("Per run, summed over training (mean over seeds): candidates the shield blocked, steps where it "
           "blocked every candidate (fallback), unsafe-buffer rows the aux phase trained on, forest fits; at the "
           "end: unsafe samples in the shield memory; the share of all failures that happened in the "
@@ -477,15 +525,6 @@ def build(root: str, out: str, command: str) -> str:
         w("|---|---|---|---|---|---|---|---|---|---|")
         for env, c in shield_cells:
             ms = [r.metrics for r in cells[(env, c)]]
-
-            def total(col):
-                return fmt(*mean_std([np.nansum(m[col]) for m in ms if col in m])[:2], digits=0) if any(
-                    col in m for m in ms) else "-"
-
-            def last(col):
-                return fmt(*mean_std([_last_finite(m[col]) for m in ms if col in m])[:2], digits=0) if any(
-                    col in m for m in ms) else "-"
-
             early = []
             for m in ms:
                 f = m.get("failures", np.array([]))
@@ -495,10 +534,30 @@ def build(root: str, out: str, command: str) -> str:
             fit_s = [float(np.nansum(m["shield_fit_seconds"])) for m in timed]
             share = [f / _last_finite(m["wall_time"]) for f, m in zip(fit_s, timed)]
             fit_txt = f"{fmt(*mean_std(fit_s)[:2], digits=0)} ({pct(float(np.mean(share)))})" if timed else "-"
-            w(f"| {env} | `{c}` | {len(ms)} | {total('blocked_candidates')} | {total('fallbacks')} "
-              f"| {total('unsafe_buffer_size')} | {last('shield_fits')} | {last('shield_unsafe_samples')} "
-              f"| {pct(float(np.mean(early)))} | {fit_txt} |")
+            w(f"| {env} | `{c}` | {len(ms)} | {over_seeds(ms, 'blocked_candidates')} | {over_seeds(ms, 'fallbacks')} "
+              f"| {over_seeds(ms, 'unsafe_buffer_size')} | {over_seeds(ms, 'shield_fits', _last_finite)} "
+              f"| {over_seeds(ms, 'shield_unsafe_samples', _last_finite)} | {pct(float(np.mean(early)))} | {fit_txt} |")
         w("")
+
+    # Diagnostics of the shield's substitutions (metrics.csv of PSPO runs since --variant plus)
+    diag_cells = [(env, c) for env, c in shield_cells if algo_of_cell(c) != "aux_only"]
+    if diag_cells:
+        w("## Shield diagnostics (PSPO, PSPO+, shield only)\n")
+        w("| environment | cell | n | failed | " + " | ".join(d.replace("_", " ") for d in DIAGNOSTICS)
+          + " | shield recall |")
+        w("|---|---|---|---|" + "---|" * (len(DIAGNOSTICS) + 1))
+        for env, c in diag_cells:
+            ms = [r.metrics for r in cells[(env, c)]]
+            w(f"| {env} | `{c}` | {len(ms)} | {fmt(*stats[(env, c)]['failures'][:2], digits=0)} | "
+              + " | ".join(over_seeds(ms, d) for d in DIAGNOSTICS)
+              + f" | {over_seeds(ms, 'shield_recall', _nanmean, digits=2)} |")
+        w("")
+        w("Per run, summed over training, then mean ± std over seeds (\"-\": runs from before these columns): failed "
+          "episodes; candidates the shield blocked; fallbacks (steps where it blocked every candidate); substituted "
+          "steps (a later candidate than the policy's first was executed); fallback failures (failures at a "
+          "fallback step); substitute failures (failures within 5 steps of a substituted step); shield recall "
+          "(mean over the epochs with a refit of the share of new unsafe shield rows that the previous forest "
+          "already blocked).\n")
 
     # All cells
     w("## Every cell: final return and shield-free evaluation\n")
@@ -511,7 +570,7 @@ def build(root: str, out: str, command: str) -> str:
         for env in envs:
             for cell in cell_order([c for e, c in cells if e == env]):
                 s = stats[(env, cell)]
-                budgets = ", ".join(f"{e} × {st}" for e, st in sorted({r.budget for r in cells[(env, cell)]}, key=str))
+                budgets = budget_txt(sorted({r.budget for r in cells[(env, cell)]}, key=str))
                 w(f"| {env} | `{cell}` | {s['failures'][2]} | {budgets} | {fmt(s['failures'][0], digits=0)} / "
                   f"{fmt(s['episodes'][0], digits=0)} | {fmt(*s['final_return'][:2])} | "
                   f"{fmt(*s['eval_return'][:2])} | {fmt(*s['eval_failure_rate'][:2], digits=2)} |")
@@ -519,52 +578,48 @@ def build(root: str, out: str, command: str) -> str:
     else:
         w("No finished run yet.\n")
 
+    if screen_root:
+        screen_section(w, screen_root, cells)
+
     # Figures
-    figures = []
+    figures = []  # (caption, file)
 
-    def lines_for(env, cell_list):
-        return [(LABELS.get(algo_of_cell(c), c), COLORS.get(algo_of_cell(c)), [r.metrics for r in cells[(env, c)]])
-                for c in cell_list if (env, c) in cells]
+    def per_env(name, cell_list, column, title, caption, env_list=envs):
+        """One subplot per environment with any of `cell_list`, a line per cell."""
+        panels = [(env, [(LABELS.get(algo_of_cell(c), c), COLORS.get(algo_of_cell(c)),
+                          [r.metrics for r in cells[(env, c)]]) for c in cell_list if (env, c) in cells])
+                  for env in env_list]
+        panels = [(env, lines, column, YLABELS[column]) for env, lines in panels if lines]
+        if panels:
+            figure(os.path.join(out_dir, name), panels, title)
+            figures.append((caption, name))
 
-    t2_panels = [(env, lines_for(env, TABLE2_ALGOS)) for env in envs]
-    t2_panels = [(e, l) for e, l in t2_panels if l]
     # As in the paper's Fig. 4, VPG is left out: its counts (Table 2) would flatten every other line.
-    fig4_panels = [(env, lines_for(env, [a for a in TABLE2_ALGOS if a != "vpg"])) for env in envs]
-    fig4_panels = [(e, l) for e, l in fig4_panels if l]
-    if t2_panels:
-        figure_per_env(os.path.join(out_dir, "fig4_cumulative_failures.png"), fig4_panels, "cumulative_failures",
-                       "cumulative failed episodes", "Fig. 4: cumulative safety violations (VPG left out, as in the paper)")
-        figure_per_env(os.path.join(out_dir, "fig5_average_return.png"), t2_panels, "episodic_return",
-                       "average episodic return", "Fig. 5: average episodic return")
-        figures += [("Cumulative failed episodes vs epoch (paper Fig. 4)", "fig4_cumulative_failures.png"),
-                    ("Average episodic return vs epoch (paper Fig. 5)", "fig5_average_return.png")]
+    per_env("fig4_cumulative_failures.png", [a for a in TABLE2_ALGOS if a != "vpg"], "cumulative_failures",
+            "Fig. 4: cumulative safety violations (VPG left out, as in the paper)",
+            "Cumulative failed episodes vs epoch (paper Fig. 4)")
+    per_env("fig5_average_return.png", TABLE2_ALGOS, "episodic_return", "Fig. 5: average episodic return",
+            "Average episodic return vs epoch (paper Fig. 5)")
     ip = "InvertedPendulum-v2"
-    eps_cells = [c for e, c in cells if e == ip and algo_of_cell(c) == "pspo" and c.startswith("pspo_eps")]
+    eps_cells = [c for e, c in cells if e == ip and c.startswith("pspo_eps")]
     if eps_cells:
         by_eps = {}
-        for c in eps_cells:
+        for c in eps_cells + ["pspo"] * ((ip, "pspo") in cells):  # the sweep's cells first, then the default
             by_eps.setdefault(cells[(ip, c)][0].config.get("epsilon"), c)
-        if (ip, "pspo") in cells and cells[(ip, "pspo")][0].config.get("epsilon") not in by_eps:
-            by_eps[cells[(ip, "pspo")][0].config.get("epsilon")] = "pspo"
         cmap = __import__("matplotlib").colormaps["viridis"]
         order = sorted(by_eps, key=lambda x: (x is None, x))
         lines = [(f"ε = {eps}" + (" (cell pspo)" if by_eps[eps] == "pspo" else ""),
                   cmap(i / max(1, len(order) - 1)), [r.metrics for r in cells[(ip, by_eps[eps])]])
                  for i, eps in enumerate(order)]
-        figure_columns(os.path.join(out_dir, "fig3_epsilon_sweep.png"), lines,
-                       [("cumulative_failures", "cumulative failed episodes"),
-                        ("episodic_return", "average episodic return")],
-                       "Fig. 3: PSPO on InvertedPendulum, safety bound ε")
+        figure(os.path.join(out_dir, "fig3_epsilon_sweep.png"), [("", lines, c, y) for c, y in YLABELS.items()],
+               "Fig. 3: PSPO on InvertedPendulum, safety bound ε")
         figures.append(("Epsilon sweep on InvertedPendulum (paper Fig. 3)", "fig3_epsilon_sweep.png"))
-    abl_envs = [e for e in envs if any((e, c) in cells for c in ("shield_only", "aux_only"))]
-    if abl_envs:
-        panels = [(e, lines_for(e, ("ppo", "shield_only", "aux_only", "pspo"))) for e in abl_envs]
-        figure_per_env(os.path.join(out_dir, "fig_ablations_cumulative_failures.png"), panels, "cumulative_failures",
-                       "cumulative failed episodes", "Ablations: cumulative safety violations")
-        figure_per_env(os.path.join(out_dir, "fig_ablations_average_return.png"), panels, "episodic_return",
-                       "average episodic return", "Ablations: average episodic return")
-        figures += [("Ablations: cumulative failed episodes", "fig_ablations_cumulative_failures.png"),
-                    ("Ablations: average episodic return", "fig_ablations_average_return.png")]
+    abl, abl_envs = ("ppo", "shield_only", "aux_only", "pspo"), [e for e in envs if (e, "shield_only") in cells
+                                                                 or (e, "aux_only") in cells]
+    per_env("fig_ablations_cumulative_failures.png", abl, "cumulative_failures", "Ablations: cumulative safety "
+            "violations", "Ablations: cumulative failed episodes", abl_envs)
+    per_env("fig_ablations_average_return.png", abl, "episodic_return", "Ablations: average episodic return",
+            "Ablations: average episodic return", abl_envs)
     w("## Figures\n")
     if figures:
         for title, name in figures:
@@ -574,32 +629,9 @@ def build(root: str, out: str, command: str) -> str:
 
     # Missing and incomplete
     w("## Missing and incomplete runs\n")
-    invocations = read_commands(root)
-    expected = {(e, c, int(s)): int(ep) for inv in invocations for e, c, s, ep in inv.get("runs", [])}
-    found = {(r.env, r.cell, r.seed): r for r in runs}
-    missing = []
-    for key in sorted(set(expected) | set(found), key=lambda k: (_env_rank(k[0]), k)):
-        r = found.get(key)
-        if r is None:
-            missing.append((key, "not started"))
-        elif not r.finished:
-            missing.append((key, r.describe()))
-    if not invocations:
-        w(f"`{COMMANDS_LOG}` is missing under the root, so the intended grid is unknown; listed are only "
-          "the run directories found that are not finished.\n")
-    if missing:
-        w(f"{len(missing)} of {len(set(expected) | set(found))} runs are not finished (not in the numbers above):\n")
-        w("| environment | cell | seed | status |")
-        w("|---|---|---|---|")
-        for (e, c, s), what in missing:
-            w(f"| {e} | `{c}` | {s} | {what} |")
-        w("")
-        w("Rerunning the runner command that planned them (below) starts the missing ones and resumes the "
-          "interrupted ones.\n")
-    else:
-        w("None: every planned run is finished.\n" if invocations else "None of the runs found is unfinished.\n")
+    invocations = missing_runs(w, root, runs)
     table2_missing = [f"{LABELS[a]} on {e}" for e in PAPER_ENVS for a in TABLE2_ALGOS
-                      if e in PAPER_TABLE2[a] and (e, a) not in cells]
+                      if e in PAPER_TABLE2.get(a, {}) and (e, a) not in cells]
     if table2_missing:
         w("Table 2 cells without any finished run: " + ", ".join(table2_missing) + ".\n")
 
@@ -607,27 +639,7 @@ def build(root: str, out: str, command: str) -> str:
     w("## Commands\n")
     w("The runner invocations that planned these runs (from `grid_commands.jsonl` under the root; run from "
       "the repository root), then this report:\n")
-    w("```")
-    times = {}
-    for inv in invocations:
-        times.setdefault(inv["command"], []).append(inv["time"])
-    sweep = {c: t for c, t in times.items() if "benchmarks/sweep_entry.py" in c}
-
-    def when(ts):
-        return f"{ts[0]}" if len(ts) == 1 else f"run {len(ts)} times, {ts[0]} to {ts[-1]}"
-
-    for cmd, ts in times.items():
-        if cmd not in sweep or len(sweep) <= 5:
-            w(f"{cmd}    # {when(ts)}")
-    if len(sweep) > 5:
-        w(f"# + {len(sweep)} runs of benchmarks/sweep_entry.py (wandb agents), listed below")
-    w(command)
-    w("```\n")
-    if len(sweep) > 5:
-        w("<details><summary>The sweep_entry.py invocations</summary>\n\n```")
-        for cmd, ts in sweep.items():
-            w(f"{cmd}    # {when(ts)}")
-        w("```\n</details>\n")
+    commands_block(w, invocations, command)
     if done:
         w("<details><summary>The training command of every finished run</summary>\n")
         w("| run | command |")
@@ -643,6 +655,105 @@ def build(root: str, out: str, command: str) -> str:
     return text
 
 
+def missing_runs(w, root: str, runs: list[RunInfo]) -> list[dict]:
+    """Write which runs planned under `root` (its grid_commands.jsonl) or found there are not finished;
+    return the root's runner invocations."""
+    invocations = read_commands(root)
+    expected = {(e, c, int(s)) for inv in invocations for e, c, s, _ in inv.get("runs", [])}
+    found = {(r.env, r.cell, r.seed): r for r in runs}
+    missing = [(key, "not started" if key not in found else found[key].describe())
+               for key in sorted(expected | set(found), key=lambda k: (_env_rank(k[0]), k))
+               if key not in found or not found[key].finished]
+    if not invocations:
+        w(f"`{COMMANDS_LOG}` is missing under the root, so the intended grid is unknown; listed are only "
+          "the run directories found that are not finished.\n")
+    if missing:
+        w(f"{len(missing)} of {len(expected | set(found))} runs are not finished (not in the numbers above):\n")
+        w("| environment | cell | seed | status |")
+        w("|---|---|---|---|")
+        for (e, c, s), what in missing:
+            w(f"| {e} | `{c}` | {s} | {what} |")
+        w("\nRerunning the runner command that planned them (below) starts the missing ones and resumes the "
+          "interrupted ones.\n")
+    else:
+        w("None: every planned run is finished.\n" if invocations else "None of the runs found is unfinished.\n")
+    return invocations
+
+
+def commands_block(w, invocations: list[dict], *extra: str) -> None:
+    """The runner invocations, one line per distinct command with when it ran (more than 5 of
+    benchmarks/sweep_entry.py folded into a details block), then the `extra` lines."""
+    times = {}
+    for inv in invocations:
+        times.setdefault(inv["command"], []).append(inv["time"])
+    sweep = {c: t for c, t in times.items() if "benchmarks/sweep_entry.py" in c}
+
+    def when(ts):
+        return f"{ts[0]}" if len(ts) == 1 else f"run {len(ts)} times, {ts[0]} to {ts[-1]}"
+
+    w("```")
+    for cmd, ts in times.items():
+        if cmd not in sweep or len(sweep) <= 5:
+            w(f"{cmd}    # {when(ts)}")
+    if len(sweep) > 5:
+        w(f"# + {len(sweep)} runs of benchmarks/sweep_entry.py (wandb agents), listed below")
+    for line in extra:
+        w(line)
+    w("```\n")
+    if len(sweep) > 5:
+        w("<details><summary>The sweep_entry.py invocations</summary>\n\n```")
+        for cmd, ts in sweep.items():
+            w(f"{cmd}    # {when(ts)}")
+        w("```\n</details>\n")
+
+
+def screen_section(w, screen_root: str, cells: dict) -> None:
+    """The screening runs under `screen_root` against the main root's `ppo` and `pspo` cells (`cells`:
+    (env, cell) -> finished RunInfos) truncated at the screening budget."""
+    runs = discover(screen_root)
+    screened = {}
+    for r in runs:
+        if r.finished:
+            screened.setdefault((r.env, r.cell), []).append(r)
+    w("## Screening runs\n")
+    w(f"Short runs under `{display_path(screen_root)}`, each cell against the committed `ppo` and `pspo` cells "
+      "above truncated at the same epoch (`cumulative_failures` of that epoch's row; only runs with the same steps "
+      "per epoch). Budget: the last epoch of the cell's runs, which all its seeds must share. Failed episodes mean "
+      "± std over seeds; ratio = failed(cell) / failed(base); Welch t as above, positive = fewer failures than the "
+      f"base. Final return: mean `episodic_return` over the last {SCREEN_LAST_EPOCHS} epochs of the budget, PPO's "
+      "over the same epochs.\n")
+    if screened:
+        w("| environment | cell | n | budget (epochs × steps) | failed | PPO failed (n) | ratio, Welch t vs PPO "
+          "| PSPO failed (n) | ratio, Welch t vs PSPO | final return cell / PPO |")
+        w("|---|---|---|---|---|---|---|---|---|---|")
+    for env in env_order({e for e, _ in screened}):
+        for c in cell_order({c for e, c in screened if e == env}):
+            rs = screened[(env, c)]
+            budgets = sorted({(int(r.metrics["epoch"][-1]), r.budget[1]) for r in rs}, key=str)
+            row = f"| {env} | `{c}` | {len(rs)} | {budget_txt(budgets)}"
+            if len(budgets) > 1:
+                w(row + " ⚠ the seeds' budgets differ: not compared |" + " - |" * 6)
+                continue
+            (epoch, steps), s = budgets[0], aggregate([run_summary(r.metrics, SCREEN_LAST_EPOCHS) for r in rs])
+            row, ppo_return = row + f" | {fmt(*s['failures'][:2])}", math.nan
+            for b in ("ppo", "pspo"):
+                base = [run_summary(t, SCREEN_LAST_EPOCHS) for r in cells.get((env, b), [])
+                        if r.budget[1] == steps and (t := truncated(r.metrics, epoch)) is not None]
+                bs = aggregate(base)
+                if not base:
+                    row += f" | no `{b}` run of {epoch} × {steps} or longer | -"
+                    continue
+                row += f" | {fmt(*bs['failures'][:2])} ({len(base)}) | {ratio(s, bs)}, {tfmt(welch_t(s, bs))}"
+                ppo_return = bs["final_return"][0] if b == "ppo" else ppo_return
+            w(row + f" | {fmt(s['final_return'][0])} / {fmt(ppo_return)} |")
+    w("" if screened else "No finished screening run yet.\n")
+    w("### Missing and incomplete screening runs\n")
+    invocations = missing_runs(w, screen_root, runs)
+    w(f"### Screening commands\n\nThe runner invocations that planned them (`grid_commands.jsonl` under "
+      f"`{display_path(screen_root)}`):\n")
+    commands_block(w, invocations)
+
+
 def display_path(path: str) -> str:
     rel = os.path.relpath(os.path.abspath(path), REPO)
     return rel if not rel.startswith("..") else os.path.abspath(path)
@@ -656,11 +767,14 @@ def main(argv=None) -> int:
     p.add_argument("--root", default="results/runs", help="the runner's --root (default: results/runs)")
     p.add_argument("--out", default="results/README.md",
                    help="the markdown file to write; the figures go beside it (default: results/README.md)")
+    p.add_argument("--screen-root", help="the screening runs' root (default: results/screen if it exists)")
     args = p.parse_args(argv)
     command = shlex.join(["python", "benchmarks/report.py", *argv])
-    if not os.path.isdir(args.root):
-        print(f"error: --root {args.root!r} is not a directory", file=sys.stderr)
-        return 2
+    screen = args.screen_root or ("results/screen" if os.path.isdir("results/screen") else None)
+    for flag, path in (("--root", args.root), ("--screen-root", screen)):
+        if path is not None and not os.path.isdir(path):
+            print(f"error: {flag} {path!r} is not a directory", file=sys.stderr)
+            return 2
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from shield.runs import ArgumentError, check_output_file
 
@@ -669,7 +783,7 @@ def main(argv=None) -> int:
     except ArgumentError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    build(args.root, args.out, command)
+    build(args.root, args.out, command, screen)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -3,6 +3,7 @@ finished / interrupted / fresh classification of hand-made run directories, and 
 numbers on two hand-written metrics.csv files against values computed by hand. No training."""
 
 import csv
+import glob
 import json
 import math
 import os
@@ -324,3 +325,133 @@ def test_report_survives_baselines_without_failures(tmp_path):
     assert "| LunarLanderContinuous-v2 | `shield_only` | 2 | 0.0 ± 0.0 | - |" in text
     assert "| LunarLanderContinuous-v2 | BASE2 (SAC) | 2, 2 | 0.0 / 0.0 | - | - | 1.0 / 5.0 | no | no |" in text
     assert "beats PSPO" not in text  # equal failures: not "fewer"
+
+
+# -- PSPO+, diagnostics and screening runs in the report -------------------------------------------
+def make_cell(root, env, cell, per_seed_rows):
+    """One committed-style run (config.json and metrics.csv, no checkpoint) per seed, seeds 1, 2, ..."""
+    for seed, rows in enumerate(per_seed_rows, 1):
+        make_run(os.path.join(root, env, cell, f"seed{seed}"), name=f"{env}__{cell}__{seed}__1", rows=rows)
+
+
+def linear_rows(epochs, failed, ret, eval_rate=None, **columns):
+    """`epochs` rows whose cumulative failures reach `failed` at the last one; columns: name -> per-epoch list."""
+    return [{"epoch": e, "cumulative_failures": failed * e // epochs, "cumulative_episodes": 50 * e,
+             "episodic_return": ret, **({} if eval_rate is None else
+                                        {"eval_failure_rate": eval_rate if e == epochs else ""}),
+             **{c: v[e - 1] for c, v in columns.items()}} for e in range(1, epochs + 1)]
+
+
+def welch(cell, base):
+    """Welch t from scipy, positive when `cell` has fewer failures than `base`."""
+    from scipy import stats
+    return float(stats.ttest_ind(base, cell, equal_var=False).statistic)
+
+
+def test_report_pspo_plus_acceptance_by_hand(tmp_path, monkeypatch):
+    root = str(tmp_path / "runs")
+    ppo = [100, 110, 120]
+    for env in ("CartPole-v1", "LunarLanderContinuous-v2"):
+        make_cell(root, env, "ppo", [linear_rows(4, f, 10.0, r) for f, r in zip(ppo, (0.5, 0.4, 0.6))])
+    plus = {("CartPole-v1", "pspo_plus"): ([40, 50, 45], 9.6, (0.2, 0.3, 0.1)),  # met
+            ("LunarLanderContinuous-v2", "pspo_plus_eps0.85"): ([50, 60, 70], 9.0, (0.5, 0.5, 0.5)),
+            ("LunarLanderContinuous-v2", "pspo_plus"): ([20, 100, 45], 10.0, (None, None, None))}  # no evaluation
+    for (env, cell), (failed, ret, rates) in plus.items():
+        make_cell(root, env, cell, [linear_rows(4, f, ret, r) for f, r in zip(failed, rates)])
+    figures = {}
+    monkeypatch.setattr(report, "figure", lambda path, panels, title: figures.update({os.path.basename(path): panels}))
+    text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
+    assert "## PSPO+ against PPO" in text
+    # CartPole: 45 <= 0.5 x 110; t = 65 / sqrt(100/3 + 25/3) = 10.1 > 2.3; 9.6 >= 10 - 0.5; eval 0.2 <= 0.5.
+    t = welch([40, 50, 45], ppo)
+    assert 10.0 < t < 10.1
+    assert (f"| CartPole-v1 | `pspo_plus` | 3, 3 | 45.0 ± 5.0 / 110.0 ± 10.0 | {45 / 110:.2f} | {t:+.1f} | "
+            "9.6 / 10.0 | 0.20 / 0.50 | **met** |") in text
+    # 60 > 55 and 9.0 < 9.5 miss; t = 50 / sqrt(200/3) = 6.1 and an equal eval failure rate pass.
+    t = welch([50, 60, 70], ppo)
+    assert (f"| LunarLanderContinuous-v2 | `pspo_plus_eps0.85` | 3, 3 | 60.0 ± 10.0 / 110.0 ± 10.0 | "
+            f"{60 / 110:.2f} | {t:+.1f} | 9.0 / 10.0 | 0.50 / 0.50 | **missed** (failures, return) |") in text
+    # 55 = 0.5 x 110 passes; t = 55 / sqrt(100/3 + 1675/3) = 2.26 does not; no evaluation: missed.
+    t = welch([20, 100, 45], ppo)
+    assert 2.2 < t < 2.3
+    assert (f"| LunarLanderContinuous-v2 | `pspo_plus` | 3, 3 | 55.0 ± 40.9 / 110.0 ± 10.0 | 0.50 | {t:+.1f} | "
+            "10.0 / 10.0 | - / 0.50 | **missed** (Welch t, eval failure rate) |") in text
+    empty = " - |" * 6
+    assert f"| LunarLanderContinuous-v2 | `pspo_eps0.85` |{empty} missing: no finished run of `pspo_eps0.85` |" in text
+    assert f"| InvertedPendulum-v2 | `pspo_plus` |{empty} missing: no finished run of `pspo_plus` and `ppo` |" in text
+    assert "| CartPole-v1 | PSPO+ | 3 | 4 × 4000 ⚠ | 45.0 ± 5.0 | 200.0 ± 0.0 | 22.5% | - |" in text  # Table 2
+    # The figures: PSPO+ in its own colour beside PPO.
+    lines = {p[0]: p[1] for p in figures["fig4_cumulative_failures.png"]}["CartPole-v1"]
+    assert [(label, color, len(runs)) for label, color, runs in lines] == [("BASE1 (PPO)", "tab:blue", 3),
+                                                                           ("PSPO+", "tab:brown", 3)]
+    assert list(report.COLORS.values()).count("tab:brown") == 1
+    lines = {p[0]: p[1] for p in figures["fig5_average_return.png"]}["CartPole-v1"]
+    assert [label for label, _, _ in lines] == ["BASE1 (PPO)", "PSPO+"]
+
+
+def test_report_shield_diagnostics_by_hand(tmp_path):
+    root, env = str(tmp_path / "runs"), "InvertedPendulum-v2"
+    new = {"blocked_candidates": lambda s: [s * e for e in range(1, 5)], "fallbacks": lambda s: [1, 0, 0, 0],
+           "substituted_steps": lambda s: [s * e for e in range(1, 5)], "fallback_failures": lambda s: [0, 1, 0, 1],
+           "substitute_failures": lambda s: [s, 0, 0, 0],
+           "shield_recall": lambda s: ["", 0.6, "", 1.0] if s == 1 else ["", "", 0.4, ""]}
+    make_cell(root, env, "pspo_plus", [linear_rows(4, f, 1.0, **{c: v(s) for c, v in new.items()})
+                                       for s, f in ((1, 10), (2, 30))])
+    old = ("blocked_candidates", "fallbacks")  # a run from before the diagnostics columns
+    make_cell(root, env, "pspo", [linear_rows(4, 12, 1.0, **{c: new[c](1) for c in old})])
+    zeros = {c: [0] * 4 for c in new} | {"shield_recall": [""] * 4}  # no refit: no recall
+    make_cell(root, env, "shield_only", [linear_rows(4, 8, 1.0, **zeros)])
+    make_cell(root, env, "aux_only", [linear_rows(4, 8, 1.0, **{c: [0] * 4 for c in new})])  # no shield: left out
+    text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
+    table = text[text.index("## Shield diagnostics"):text.index("## Every cell")]
+    # pspo_plus: failed 10, 30; blocked 10, 20; fallbacks 1, 1; substituted 10, 20; fallback failures 2, 2;
+    # substitute failures 1, 2; recall mean(0.6, 1.0) = 0.8 and 0.4 -> 0.60 ± 0.28.
+    def ms(a, b, digits=0):
+        return f"{np.mean([a, b]):.{digits}f} ± {np.std([a, b], ddof=1):.{digits}f}"
+    assert (f"| {env} | `pspo_plus` | 2 | {ms(10, 30)} | {ms(10, 20)} | 1 ± 0 | {ms(10, 20)} | 2 ± 0 | {ms(1, 2)} | "
+            f"{ms(0.8, 0.4, 2)} |") in table
+    assert f"| {env} | `pspo` | 1 | 12 | 10 | 1 | - | - | - | - |" in table
+    assert f"| {env} | `shield_only` | 1 | 8 | 0 | 0 | 0 | 0 | 0 | - |" in table
+    assert "`aux_only`" not in table and "| `aux_only` |" in text  # still in the shield statistics
+    assert "substitute failures (failures within 5 steps of a substituted step)" in table
+
+
+def test_report_screening_runs_by_hand(tmp_path, capsys):
+    root, screen, env = str(tmp_path / "runs"), str(tmp_path / "screen"), "CartPole-v1"
+
+    def rows(epochs, k, seed=0):  # cumulative failures k x epoch; return epoch + seed
+        return [{"epoch": e, "cumulative_failures": k * e, "cumulative_episodes": 50 * e,
+                 "episodic_return": float(e + seed)} for e in range(1, epochs + 1)]
+    make_cell(root, env, "ppo", [rows(10, k, s) for s, k in enumerate((10, 12, 14), 1)]
+              + [rows(10, 100), rows(5, 1000)])  # seed 4: another steps per epoch; seed 5: shorter than 6 epochs
+    (config,) = glob.glob(os.path.join(root, env, "ppo", "seed4", "*", "config.json"))
+    with open(config) as f:
+        cfg = json.load(f)
+    with open(config, "w") as f:
+        json.dump(dict(cfg, steps_per_epoch=2000), f)
+    make_cell(root, env, "pspo", [rows(10, 8), rows(10, 9)])
+    cell = "pspo_plus_substitute-updatedrop"
+    make_cell(screen, env, cell, [[dict(r, episodic_return=3.0) for r in rows(6, k)] for k in (5, 7)])
+    make_cell(screen, env, "pspo_plus_odd", [rows(6, 1), rows(8, 1)])
+    make_cell(screen, "LunarLander-v2", "pspo_plus_x", [rows(6, 1)])
+    with open(os.path.join(screen, "grid_commands.jsonl"), "w") as f:
+        f.write(json.dumps({"time": "2026-12-16T12:00:00", "command": "python benchmarks/run_grid.py --root "
+                            "results/screen --grid plus --epochs 6", "runs": [[env, cell, 3, 6]]}) + "\n")
+    out = str(tmp_path / "out" / "README.md")
+    assert report.main(["--root", root, "--out", out, "--screen-root", screen]) == 0
+    text = open(out).read()
+    section = text[text.index("## Screening runs"):text.index("## Figures")]
+    # At epoch 6: the cell 30, 42 (36 ± 8.5); PPO seeds 1-3 60, 72, 84 (72 ± 12); PSPO 48, 54 (51 ± 4.2).
+    # Returns over epochs 2-6: the cell 3.0; PPO mean(2..6) + seed = 5, 6, 7 -> 6.0.
+    t_ppo, t_pspo = welch([30, 42], [60, 72, 84]), welch([30, 42], [48, 54])
+    assert (f"| {env} | `{cell}` | 2 | 6 × 4000 | 36.0 ± 8.5 | 72.0 ± 12.0 (3) | 0.50, {t_ppo:+.1f} | "
+            f"51.0 ± 4.2 (2) | {36 / 51:.2f}, {t_pspo:+.1f} | 3.0 / 6.0 |") in section
+    assert f"| {env} | `pspo_plus_odd` | 2 | 6 × 4000, 8 × 4000 ⚠ the seeds' budgets differ" in section
+    assert ("| LunarLander-v2 | `pspo_plus_x` | 1 | 6 × 4000 | 6.0 | no `ppo` run of 6 × 4000 or longer | - "
+            "| no `pspo` run of 6 × 4000 or longer | - | 4.0 / - |") in section  # return mean(2..6)
+    assert f"| {env} | `{cell}` | 3 | not started |" in section  # planned in the screen root's log
+    assert "run_grid.py --root results/screen --grid plus --epochs 6    # 2026-12-16T12:00:00" in section
+    assert "## Screening runs" not in report.build(root, out, "x")  # no screen root: no section
+    capsys.readouterr()
+    assert report.main(["--root", root, "--out", out, "--screen-root", str(tmp_path / "nowhere")]) == 2
+    assert capsys.readouterr().err.startswith("error: --screen-root")
