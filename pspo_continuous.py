@@ -51,9 +51,9 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 # combination chosen from the screening in results/README.md, the same on every environment.
 VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "fallback": "first", "distill_ub_weight": "once",
-              "epsilon": None},  # epsilon None: Table 1's
+              "fallback_penalty": 0.0, "epsilon": None},  # epsilon None: Table 1's
     "plus": {"substitute_update": "drop", "label_horizon": 10, "fallback": "first", "distill_ub_weight": "multiplicity",
-             "epsilon": 0.85},
+             "fallback_penalty": 0.0, "epsilon": 0.85},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -96,6 +96,9 @@ class Args:
     """the shield labels the H executed steps that end in a failure unsafe (1: the paper's one-step label)"""
     fallback: Annotated[Optional[Literal["first", "lowest"]], DESCRIBED] = None
     """when every candidate is blocked, execute the 'first' (the paper) or the one of 'lowest' P(unsafe)"""
+    fallback_penalty: Annotated[Optional[float], DESCRIBED] = None
+    """PPO's reward at a step where every candidate was blocked gets this fraction of PENALTY added (0: the paper),
+    so GAE carries the shield's warning back to the steps that led there; metrics keep the env's reward"""
     distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], DESCRIBED] = None
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
     EB + UB concatenation counts it: a fallback state n_max_samp + 1 times)"""
@@ -199,6 +202,7 @@ def validate(args: Args):
     for name in ("actor_lr", "critic_lr", "aux_lr", "distill_lr", "clip_coef", "max_grad_norm"):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive")
     require(args.ent_coef >= 0, "--ent-coef must be >= 0")
+    require(np.isfinite(args.fallback_penalty) and args.fallback_penalty >= 0, "--fallback-penalty must be >= 0")
     require(np.isfinite(args.penalty), f"--penalty must be finite, got {args.penalty}")
     require(-10.0 <= args.init_log_std <= 2.0, f"--init-log-std must be in [-10, 2], got {args.init_log_std}")
     check_output_dir(args.output_dir)
@@ -643,7 +647,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         last_values = np.asarray(value_jit(critic_state.params, obs))
         next_values = np.concatenate([eb_values[1:], last_values[None]])
         next_values = np.where(eb_dones > 0, eb_next_values, next_values)
-        adv, returns = gae_jit(jnp.asarray(eb_rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
+        rewards = eb_rewards
+        if args.fallback_penalty > 0:  # beyond the paper: a fallback (no candidate allowed) costs part of PENALTY
+            rewards = eb_rewards + np.float32(args.fallback_penalty * args.penalty) * (fallback_buf & ~eb_failed)
+        adv, returns = gae_jit(jnp.asarray(rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
                                jnp.asarray(eb_terminated), jnp.asarray(eb_dones))
 
         # -- Actor-critic training phase (L29-33) ---------------------------------------------
