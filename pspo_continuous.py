@@ -360,6 +360,12 @@ def substitute_batch(batch, mode, proposal_logp=None):
     return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask}
 
 
+def fallback_shaped(rewards, fallback, failed, fraction, penalty):
+    """beyond the paper (--fallback-penalty): PPO's rewards with `fraction` x PENALTY added at the steps where
+    every candidate was blocked and no failure followed (a failure already has PENALTY as its reward)."""
+    return rewards + np.float32(fraction * penalty) * (fallback & ~failed)
+
+
 def minibatch_scan(state, data, key, epochs, num_minibatches, step):
     """`epochs` shuffled passes over `data` (a pytree of (N, ...) arrays) in `num_minibatches`
     minibatches, applying `step(state, minibatch) -> (state, metrics)`; returns the mean metrics."""
@@ -649,7 +655,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         next_values = np.where(eb_dones > 0, eb_next_values, next_values)
         rewards = eb_rewards
         if args.fallback_penalty > 0:  # beyond the paper: a fallback (no candidate allowed) costs part of PENALTY
-            rewards = eb_rewards + np.float32(args.fallback_penalty * args.penalty) * (fallback_buf & ~eb_failed)
+            rewards = fallback_shaped(eb_rewards, fallback_buf, eb_failed, args.fallback_penalty, args.penalty)
         adv, returns = gae_jit(jnp.asarray(rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
                                jnp.asarray(eb_terminated), jnp.asarray(eb_dones))
 

@@ -168,13 +168,22 @@ def test_failures_after_counts_failures_within_the_window_of_the_same_episode():
     assert count == 1
 
 
+@pytest.mark.parametrize("module", [pd, pc])
+def test_fallback_penalty_adds_part_of_the_penalty_at_fallbacks_that_did_not_fail(module):
+    rewards = np.array([[1.0, 1.0], [1.0, -10.0]], np.float32)
+    fallback = np.array([[True, False], [False, True]])
+    failed = np.array([[False, False], [False, True]])
+    np.testing.assert_allclose(module.fallback_shaped(rewards, fallback, failed, 0.25, -10.0),
+                               [[-1.5, 1.0], [1.0, -10.0]])
+
+
 # -- --variant ----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("module,script,env", [(pd, "pspo_discrete", "LunarLander-v2"),
                                                (pc, "pspo_continuous", "LunarLanderContinuous-v2")])
 def test_variant_sets_its_options_and_explicit_flags_override(module, script, env, tmp_path):
     paper = parse(module.Args, script, module.validate, ["--env-id", env, "--output-dir", str(tmp_path)])[0]
-    assert (paper.substitute_update, paper.label_horizon, paper.fallback, paper.distill_ub_weight) == (
-        "paper", 1, "first", "once")
+    assert (paper.substitute_update, paper.label_horizon, paper.fallback, paper.distill_ub_weight,
+            paper.fallback_penalty) == ("paper", 1, "first", "once", 0.0)
     assert paper.epsilon == (0.85 if env == "LunarLander-v2" else 1.0)  # Table 1
     plus = parse(module.Args, script, module.validate, ["--env-id", env, "--variant", "plus", "--output-dir", str(tmp_path)])[0]
     for name, value in module.VARIANTS["plus"].items():

@@ -187,6 +187,9 @@ RUNS = {
     "pendulum": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4"],
     "pendulum_again": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4"],
     "lander": ["--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85", "--n-ss-update", "2"],
+    # PSPO+ with every other option as well: it runs and its diagnostics add up.
+    "pendulum_plus": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4", "--variant", "plus", "--substitute-update",
+                      "penalty", "--fallback", "lowest", "--fallback-penalty", "0.1", "--label-horizon", "3"],
 }
 
 
@@ -262,6 +265,24 @@ def test_smoke_run(runs, name, gym_id, epsilon, obs_dim, action_dim):
     assert params["params"]["log_std"].shape == (action_dim,)
     shield = AdaptiveShield.load(os.path.join(r["dir"], "shield.pkl"))
     assert shield.action_dim == action_dim and not shield.discrete and shield.n_fits == int(rows[-1]["shield_fits"])
+
+
+def test_plus_variant_runs_and_its_diagnostics_add_up(runs):
+    r = runs["pendulum_plus"]
+    assert r["header"] == COLUMNS
+    with open(os.path.join(r["dir"], "config.json")) as f:
+        config = json.load(f)
+    assert (config["variant"], config["substitute_update"], config["fallback"], config["label_horizon"]) == (
+        "plus", "penalty", "lowest", 3)
+    assert config["epsilon"] == pc.VARIANTS["plus"]["epsilon"]
+    blocked = 0
+    for x in r["rows"]:
+        assert int(x["fallback_failures"]) <= int(x["failures"]) and int(x["substitute_failures"]) <= int(x["failures"])
+        assert int(x["substituted_steps"]) * 1 <= int(x["blocked_candidates"])  # a substitution blocks >= 1 candidate
+        assert x["shield_recall"] == "" or 0.0 <= float(x["shield_recall"]) <= 1.0
+        blocked += int(x["blocked_candidates"])
+    assert blocked > 0
+    assert AdaptiveShield.load(os.path.join(r["dir"], "shield.pkl")).label_horizon == 3
 
 
 def test_determinism(runs):

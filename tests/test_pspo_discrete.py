@@ -148,7 +148,9 @@ def check_metrics(rows, epochs, steps):
             assert 0.0 <= float(r["eval_failure_rate"]) <= 1.0
 
 
-@pytest.mark.parametrize("env_id,extra", [("CartPole-v1", ["--epsilon", "0.5"]), ("LunarLander-v2", [])])
+@pytest.mark.parametrize("env_id,extra", [("CartPole-v1", ["--epsilon", "0.5"]), ("LunarLander-v2", []),
+                                          ("CartPole-v1", ["--variant", "plus", "--substitute-update", "penalty",
+                                                           "--fallback", "lowest", "--fallback-penalty", "0.1"])])
 def test_smoke_run_writes_metrics_and_artifacts(tmp_path, env_id, extra):
     proc, out = run_script(tmp_path, "--env-id", env_id, *extra)
     assert proc.returncode == 0, proc.stderr
