@@ -40,8 +40,8 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "discrete_shield": "relabel", "fallback": "first",
               "distill_ub_weight": "once", "fallback_penalty": 0.0, "epsilon": None},  # epsilon None: Table 1's
-    "plus": {"substitute_update": "drop", "label_horizon": 10, "discrete_shield": "binary", "fallback": "first",
-             "distill_ub_weight": "multiplicity", "fallback_penalty": 0.0, "epsilon": 0.85},
+    "plus": {"substitute_update": "penalty", "label_horizon": 10, "discrete_shield": "binary", "fallback": "first",
+             "distill_ub_weight": "multiplicity", "fallback_penalty": 0.0, "epsilon": 0.6},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
