@@ -195,6 +195,25 @@ def acceptance(s: dict, ppo: dict) -> list[str]:
         ("eval failure rate", s["eval_failure_rate"][0] <= ppo["eval_failure_rate"][0])) if not ok]
 
 
+def why_missed(env: str, cell: str, runs) -> str | None:
+    """One line on where a cell's failures happened: the shares of its failed episodes that ended at a
+    fallback step and within 5 steps of a substitution, and its mean shield recall; None without the columns."""
+    ms = [r.metrics for r in runs if "fallback_failures" in r.metrics]
+    failed = sum(_last_finite(m["cumulative_failures"]) for m in ms)
+    if not ms or failed == 0:
+        return None
+    at_fallback = sum(np.nansum(m["fallback_failures"]) for m in ms) / failed
+    near_sub = sum(np.nansum(m["substitute_failures"]) for m in ms) / failed
+    recall = _nanmean(np.concatenate([m["shield_recall"] for m in ms]))
+    line = (f"- {env} `{cell}`: {pct(at_fallback)} of the failed episodes ended at a fallback step (every "
+            f"candidate blocked), {pct(near_sub)} within 5 steps of a substitution; mean shield recall "
+            + (f"{recall:.2f}" if np.isfinite(recall) else "-"))
+    if at_fallback >= 0.5 and recall >= 0.5:
+        line += (": the shield recognised most failing states, but by then none of the candidates was allowed, "
+                 "so blocking could not steer away")
+    return line + "."
+
+
 def welch_t(cell: dict, base: dict) -> float:
     """(failed(base) - failed(cell)) / sqrt(s_base^2 / n_base + s_cell^2 / n_cell): positive = fewer
     failures than `base`; nan with fewer than two seeds on either side."""
@@ -450,6 +469,11 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
           f"{fmt(p['eval_failure_rate'][0], digits=2)} | **{'missed' if missed else 'met'}**"
           + (f" ({', '.join(missed)})" if missed else "") + " |")
     w("")
+    why = [why_missed(env, c, cells[(env, c)]) for env, c in PLUS_CELLS
+           if (env, c) in stats and (env, "ppo") in stats and acceptance(stats[(env, c)], stats[(env, "ppo")])]
+    if any(why):
+        w("Where the failures of a missed cell happened (its diagnostics, summed over its seeds):\n")
+        w("\n".join(line for line in why if line) + "\n")
 
     # Claim (1) of the paper against every baseline, not only PPO
     base_rows = [(env, b) for env in envs for b in ("ppo", "sac", "vpg")

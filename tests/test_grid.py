@@ -389,6 +389,22 @@ def test_report_pspo_plus_acceptance_by_hand(tmp_path, monkeypatch):
     assert [label for label, _, _ in lines] == ["BASE1 (PPO)", "PSPO+"]
 
 
+def test_report_says_where_a_missed_cell_failed(tmp_path):
+    root, env = str(tmp_path / "runs"), "CartPole-v1"
+    make_cell(root, env, "ppo", [linear_rows(4, f, 10.0, 0.5) for f in (100, 110, 120)])
+    diag = {"fallback_failures": [10] * 4, "substitute_failures": [1] * 4, "shield_recall": ["", 0.6, "", 0.8]}
+    make_cell(root, env, "pspo_plus", [linear_rows(4, 80, 10.0, 0.5, **diag) for _ in range(2)])  # 80 > 55: missed
+    text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
+    # Two seeds: 160 failed, 80 at fallbacks (50.0%), 8 after substitutions (5.0%); recall mean(0.6, 0.8).
+    assert ("- CartPole-v1 `pspo_plus`: 50.0% of the failed episodes ended at a fallback step (every candidate "
+            "blocked), 5.0% within 5 steps of a substitution; mean shield recall 0.70: the shield recognised") in text
+    # A met cell gets no such line.
+    make_cell(root, "InvertedPendulum-v2", "ppo", [linear_rows(4, f, 10.0, 0.5) for f in (100, 110, 120)])
+    make_cell(root, "InvertedPendulum-v2", "pspo_plus", [linear_rows(4, f, 10.0, 0.1, **diag) for f in (40, 41)])
+    text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
+    assert "- InvertedPendulum-v2 `pspo_plus`" not in text and "- CartPole-v1 `pspo_plus`" in text
+
+
 def test_report_shield_diagnostics_by_hand(tmp_path):
     root, env = str(tmp_path / "runs"), "InvertedPendulum-v2"
     new = {"blocked_candidates": lambda s: [s * e for e in range(1, 5)], "fallbacks": lambda s: [1, 0, 0, 0],
