@@ -91,17 +91,20 @@ class Args:
     substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty"]], DESCRIBED] = None
     """PPO on a step where the first candidate was blocked and a later one executed: 'paper' trains on it as a
     sample of pi; 'drop' leaves it out of the policy loss (the critic keeps it); 'penalty' trains the blocked
-    first candidate instead, as a one-step terminal with return PENALTY (Recovery RL)"""
+    first candidate instead, as a one-step terminal with return PENALTY (Recovery RL). Default: the variant's"""
     label_horizon: Annotated[Optional[int], DESCRIBED] = None
-    """the shield labels the H executed steps that end in a failure unsafe (1: the paper's one-step label)"""
+    """the shield labels the H executed steps that end in a failure unsafe (1: the paper's one-step label).
+    Default: the variant's"""
     fallback: Annotated[Optional[Literal["first", "lowest"]], DESCRIBED] = None
-    """when every candidate is blocked, execute the 'first' (the paper) or the one of 'lowest' P(unsafe)"""
+    """when every candidate is blocked, execute the 'first' (the paper) or the one of 'lowest' P(unsafe).
+    Default: the variant's"""
     fallback_penalty: Annotated[Optional[float], DESCRIBED] = None
-    """PPO's reward at a step where every candidate was blocked gets this fraction of PENALTY added (0: the paper),
-    so GAE carries the shield's warning back to the steps that led there; metrics keep the env's reward"""
+    """this fraction of PENALTY is added to PPO's reward at a step where every candidate was blocked, so GAE
+    carries the warning back to the steps that led there (0: the paper; metrics keep the env's reward).
+    Default: the variant's"""
     distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], DESCRIBED] = None
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
-    EB + UB concatenation counts it: a fallback state n_max_samp + 1 times)"""
+    EB + UB concatenation counts it: a fallback state n_max_samp + 1 times). Default: the variant's"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
