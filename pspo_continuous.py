@@ -104,7 +104,7 @@ class Args:
     Default: the variant's"""
     distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], DESCRIBED] = None
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
-    EB + UB concatenation counts it: a fallback state n_max_samp + 1 times). Default: the variant's"""
+    EB + UB concatenation counts it: n_max_samp at a fallback, one more if it failed). Default: the variant's"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -574,6 +574,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         key, shield, counters = jnp.asarray(saved["key"]), saved["shield"], checkpoint["counters"]
         first_epoch = checkpoint["epoch"] + 1
         reset_seed = args.seed + 7919 * first_epoch  # fresh episodes, distinct from the first run's
+        shield.end_episodes()  # --label-horizon > 1: the held-back steps belong to the cut episodes
         print(f"[resume] {run.dir}: continuing at epoch {first_epoch} of {args.epochs}; "
               "the episodes in progress at the checkpoint start again", file=sys.stderr)
     global_step, cum_episodes, cum_failures, episodes_since_fit = (

@@ -159,7 +159,9 @@ class AdaptiveShield:
         if self.label_horizon == 1:
             self.record(obs, actions, failed)
             return
-        block = {"obs": np.asarray(obs, np.float32), "actions": np.asarray(actions), "failed": failed, "dones": dones}
+        # Copies: the held-back steps must not be views of the caller's buffers, which it overwrites.
+        block = {"obs": np.array(obs, np.float32), "actions": np.array(actions), "failed": failed.copy(),
+                 "dones": dones.copy()}
         if self._pending is not None:
             block = {k: np.concatenate([self._pending[k], v]) for k, v in block.items()}
         labels = multi_step_labels(block["failed"], block["dones"], self.label_horizon)
@@ -167,6 +169,12 @@ class AdaptiveShield:
         if cut:
             self.record(block["obs"][:cut], block["actions"][:cut], labels[:cut])
         self._pending = {k: v[cut:] for k, v in block.items()}
+
+    def end_episodes(self) -> None:
+        """The episodes in progress were cut (a resumed run starts fresh ones): a later failure must not
+        label the held-back steps of the old episodes."""
+        if self._pending is not None and len(self._pending["dones"]):
+            self._pending["dones"][-1] = True
 
     @property
     def n_safe(self) -> int:

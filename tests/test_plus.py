@@ -65,6 +65,28 @@ def test_record_steps_holds_back_the_last_h_minus_1_steps_until_their_labels_are
         np.testing.assert_array_equal(a, b)
 
 
+def test_held_back_steps_are_copies_and_a_resume_ends_their_episodes():
+    T, E, H = 6, 1, 3
+    obs = np.arange(T * E * 2, dtype=np.float32).reshape(T, E, 2)
+    actions = np.zeros((T, E), int)
+    none = np.zeros((T, E), bool)
+    kept = _shield(label_horizon=H)
+    kept.record_steps(obs, actions, none, none)
+    obs[:] = -1.0  # the caller reuses its buffer for the next epoch
+    failed = np.zeros((1, E), bool)
+    failed[0, 0] = True
+    kept.record_steps(np.full((1, E, 2), 7.0, np.float32), np.zeros((1, E), int), failed, failed)
+    x, y = kept.memory()
+    # The failure labels the held-back rows 4, 5 and itself; row 4 is final now and still holds its own values.
+    np.testing.assert_array_equal(x[y > 0], [[8.0, 9.0]])
+    cut = _shield(label_horizon=H)
+    cut.record_steps(np.arange(T * E * 2, dtype=np.float32).reshape(T, E, 2), actions, none, none)
+    cut.end_episodes()  # a resumed run starts fresh episodes
+    cut.record_steps(np.full((1, E, 2), 7.0, np.float32), np.zeros((1, E), int), failed, failed)
+    assert cut.n_unsafe == 0 and cut.n_safe == T - 1  # row 4 recorded safe: the new failure does not reach it
+    assert cut.memory()[1].max() == 0
+
+
 # -- the binary discrete shield -------------------------------------------------------------------------
 def test_binary_shield_features_are_observation_and_one_hot_action():
     obs = np.array([[0.5, -1.0], [2.0, 3.0]], np.float32)
