@@ -7,6 +7,6 @@ from shield.envs import (ENV_SPECS, EnvSpec, SafetyWrapper, UnknownEnvError, mak
                          resolve_env, step_outcome, supported_ids)
 from shield.forest import ForestArrays, export_forest, forest_predict
 
-__all__ = ["AdaptiveShield", "all_action_rows", "failures_after", "multi_step_labels", "one_hot_features", "ENV_SPECS", "EnvSpec", "ForestArrays", "SafetyWrapper", "UnknownEnvError",
-           "export_forest", "forest_predict", "make_env", "make_vector_env", "resolve_env", "step_outcome",
-           "supported_ids"]
+__all__ = ["AdaptiveShield", "ENV_SPECS", "EnvSpec", "ForestArrays", "SafetyWrapper", "UnknownEnvError",
+           "all_action_rows", "export_forest", "failures_after", "forest_predict", "make_env", "make_vector_env",
+           "multi_step_labels", "one_hot_features", "resolve_env", "step_outcome", "supported_ids"]

@@ -101,8 +101,8 @@ class AdaptiveShield:
             names += [f"action=={i}" for i in range(n_actions)]
         self.feature_names = names
         # Output columns of the compiled predictor: one per action (label i+1), or the unsafe label.
-        self.label_columns = list(range(1, n_actions + 1)) if self.discrete and not binary_actions else [1]
         self.relabel = self.discrete and not binary_actions
+        self.label_columns = list(range(1, n_actions + 1)) if self.relabel else [1]
         self._rng = np.random.default_rng(seed)
         self._safe_x = np.zeros((memory_cap, self.n_features), np.float32)
         self._safe_seen = 0  # safe samples offered to the reservoir so far
@@ -227,9 +227,10 @@ class AdaptiveShield:
         if self.forest is None or not len(x_new):
             return
         proba = self.forest.predict_proba(x_new)
-        col_of = {int(c): k for k, c in enumerate(self.forest.classes_)}
-        p = np.array([proba[i, col_of[int(y)]] if int(y) in col_of else 0.0 for i, y in enumerate(y_new)])
-        self.recall_hits = int((p > self.epsilon).sum())
+        # Each row's label -> its predict_proba column (sklearn keeps only the labels it has seen).
+        col = np.searchsorted(self.forest.classes_, y_new).clip(max=len(self.forest.classes_) - 1)
+        seen = self.forest.classes_[col] == y_new
+        self.recall_hits = int((seen & (proba[np.arange(len(y_new)), col] > self.epsilon)).sum())
 
     # -- queries ----------------------------------------------------------------------------------
     def unsafe_prob(self, obs, actions) -> np.ndarray:
