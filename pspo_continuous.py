@@ -39,7 +39,7 @@ import optax
 from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield import (AdaptiveShield, UnknownEnvError, failures_after, forest_predict, make_vector_env, resolve_env,
+from shield import (AdaptiveShield, EnvSpecError, failures_after, forest_predict, make_vector_env, resolve_env,
                     step_outcome)
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, progress, require,
@@ -179,7 +179,7 @@ def validate(args: Args):
     try:
         # Quiet here: on bad input the error must be the only line on stderr; main() says the mapping.
         spec = resolve_env(args.env_id, verbose=False)
-    except UnknownEnvError as e:
+    except EnvSpecError as e:
         raise ArgumentError(str(e))
     require(not spec.discrete, f"{args.env_id} has discrete actions: use pspo_discrete.py")
     for name, value in VARIANTS[args.variant].items():  # explicit flags override the variant

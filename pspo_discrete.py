@@ -27,7 +27,7 @@ import optax
 from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield import (AdaptiveShield, UnknownEnvError, all_action_rows, failures_after, forest_predict, make_vector_env,
+from shield import (AdaptiveShield, EnvSpecError, all_action_rows, failures_after, forest_predict, make_vector_env,
                     resolve_env, step_outcome)
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, progress, require,
@@ -166,7 +166,7 @@ def validate(args: Args):
     """Resolve the per-environment defaults and check every value before anything is written."""
     try:
         spec = resolve_env(args.env_id, verbose=False)  # the mapping line comes after validation
-    except UnknownEnvError as e:
+    except EnvSpecError as e:
         raise ArgumentError(str(e))
     require(spec.discrete, f"{args.env_id} has continuous actions: use pspo_continuous.py")
     for name, value in VARIANTS[args.variant].items():  # explicit flags override the variant

@@ -42,7 +42,7 @@ import optax
 from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield import UnknownEnvError, make_vector_env, resolve_env, step_outcome
+from shield import EnvSpecError, make_vector_env, resolve_env, step_outcome
 from shield.runs import (BASE_COLUMNS, DESCRIBED, ArgumentError, NonFiniteError, Run, TimedJit, check_finite,
                          check_output_dir, cli_main, progress, require, to_host)
 
@@ -115,7 +115,7 @@ def validate(args: Args):
     try:
         # Quiet here: on bad input the error must be the only line on stderr; main() says the mapping.
         spec = resolve_env(args.env_id, verbose=False)
-    except UnknownEnvError as e:
+    except EnvSpecError as e:
         raise ArgumentError(str(e))
     require(not spec.discrete, f"{args.env_id} has discrete actions: SAC is continuous only (BASE2); "
                                "use baselines/vpg_discrete.py or pspo_discrete.py")

@@ -105,6 +105,13 @@ class GridError(Exception):
 
 
 # -- Environments ---------------------------------------------------------------------------------
+def child_environment() -> dict:
+    """The training processes run in the repository; a user's env module (`--envs my_envs:MyEnv-v0`) is
+    found from the directory the runner was started in, so that directory goes on their PYTHONPATH."""
+    path = os.pathsep.join(p for p in (os.getcwd(), os.environ.get("PYTHONPATH")) if p)
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path}
+
+
 _SPECS = None
 
 
@@ -126,20 +133,35 @@ def env_specs():
 
 
 def env_spec(env_id: str):
+    if ":" in env_id:  # a user's env, `module:Env-v0`: its module registers it with the real shield package
+        if REPO not in sys.path:
+            sys.path.insert(0, REPO)
+        from shield.envs import EnvSpecError, resolve_env
+
+        try:
+            return resolve_env(env_id, verbose=False)
+        except EnvSpecError as e:
+            raise GridError(str(e)) from None
     for spec in env_specs():
         if env_id == spec.gym_id or env_id in spec.aliases:
             return spec
     ids = [i for s in env_specs() for i in (*s.aliases, s.gym_id)]
-    raise GridError(f"unknown env id {env_id!r}; supported: {', '.join(ids)}")
+    raise GridError(f"unknown env id {env_id!r} (a user's env is named 'module:Env-v0'); supported: {', '.join(ids)}")
 
 
 def canonical_env(env_id: str) -> str:
-    """The directory name of an env: the paper's name for the four paper envs, whatever alias was given."""
+    """The name of an env in the grid: the paper's name for the four paper envs, whatever alias was given;
+    a user's `module:Env-v0` as given (its directory is `Env-v0`, see env_dir)."""
     spec = env_spec(env_id)
     for name in PAPER_ENVS:
         if name == spec.gym_id or name in spec.aliases:
             return name
     return env_id
+
+
+def env_dir(env: str) -> str:
+    """The directory of an env under the root: a user's `module:Env-v0` lives in `Env-v0`."""
+    return env.rpartition(":")[2]
 
 
 # -- Cells ----------------------------------------------------------------------------------------
@@ -204,7 +226,7 @@ class Job:
         return discrete if env_spec(self.env).discrete else continuous
 
     def seed_dir(self, root: str) -> str:
-        return os.path.join(root, self.env, self.cell, f"seed{self.seed}")
+        return os.path.join(root, env_dir(self.env), self.cell, f"seed{self.seed}")
 
     def request(self) -> dict:
         """What grid.json records: the flags that decide the run's results."""
@@ -501,7 +523,7 @@ class Runner:
             log.flush()
             proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                     start_new_session=True, pass_fds=(fd,),
-                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                    env=child_environment())
         except BaseException:
             os.close(fd)
             raise

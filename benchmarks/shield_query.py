@@ -26,7 +26,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shield import (AdaptiveShield, UnknownEnvError, forest_predict, make_vector_env, resolve_env,  # noqa: E402
+from shield import (AdaptiveShield, EnvSpecError, forest_predict, make_vector_env, resolve_env,  # noqa: E402
                     step_outcome)
 from shield.runs import run_jax_inline  # noqa: E402
 
@@ -138,7 +138,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     try:
         args.envs = [resolve_env(e, verbose=False).gym_id for e in args.envs]
-    except UnknownEnvError as e:
+    except EnvSpecError as e:
         parser.error(str(e))
     run_jax_inline()  # as the training scripts run (PSPO_JAX_ASYNC=1: JAX's default)
 

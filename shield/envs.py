@@ -2,13 +2,19 @@
 environment factory that applies them.
 
 A constraint is a predicate over *named* fields of the raw observation, so it reads like the
-paper's table. To add an environment, append an `EnvSpec` to `ENV_SPECS` (see README, "Adding an
-environment"); no algorithm script needs to change.
+paper's table. A user's own environment is registered from the user's own module with
+`register_env(EnvSpec(...))` and named `--env-id "my_module:MyEnv-v0"`, as gymnasium.make names it:
+the module is imported (from the current directory or PYTHONPATH) and registers itself (README,
+"Adding an environment"); no script and no file of this package needs to change.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import math
+import numbers
+import os
 import sys
 from typing import Callable, Mapping
 
@@ -16,12 +22,19 @@ import gymnasium as gym
 import numpy as np
 
 
+class EnvSpecError(ValueError):
+    """An env id that cannot be used: unknown, its module failing to import, its spec invalid, or its
+    constraint failing on an observation. The message is one line, for the user."""
+
+
+class UnknownEnvError(EnvSpecError):
+    pass
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvSpec:
     gym_id: str
     """The gymnasium 1.x id that is actually built."""
-    aliases: tuple[str, ...]
-    """Older ids (the paper's) that map to `gym_id`."""
     obs_names: tuple[str, ...]
     """One name per observation dimension, in order; the constraint and the shield rules use them."""
     is_safe: Callable[[Mapping[str, float]], bool]
@@ -32,9 +45,25 @@ class EnvSpec:
     epochs: int
     """Table 2 training budget (epochs of 4000 steps)."""
     discrete: bool
+    """Discrete actions (pspo_discrete.py, vpg_discrete.py) or a Box (the continuous scripts)."""
+    aliases: tuple[str, ...] = ()
+    """Other ids (the paper's older ones) that map to `gym_id`."""
 
     def safe(self, obs) -> bool:
-        return bool(self.is_safe(dict(zip(self.obs_names, np.asarray(obs, dtype=np.float64).tolist()))))
+        named = dict(zip(self.obs_names, np.asarray(obs, dtype=np.float64).tolist()))
+        try:
+            verdict = self.is_safe(named)
+        except Exception as e:  # a user's constraint: name it and the observation, no traceback
+            raise EnvSpecError(f"the constraint of {self.gym_id} raised {type(e).__name__}: {e} "
+                               f"on the observation {_short(named)}") from None
+        if not isinstance(verdict, (bool, np.bool_)):
+            raise EnvSpecError(f"the constraint of {self.gym_id} returned {type(verdict).__name__} {verdict!r}, "
+                               f"not a bool, on the observation {_short(named)}")
+        return bool(verdict)
+
+
+def _short(named: Mapping[str, float]) -> str:
+    return "{" + ", ".join(f"{k}: {v:.4g}" for k, v in named.items()) + "}"
 
 
 def _pole_safe(o: Mapping[str, float]) -> bool:
@@ -52,37 +81,148 @@ def _lander_safe(o: Mapping[str, float]) -> bool:
 
 _LANDER_OBS = ("x", "y", "vx", "vy", "angle", "angular_vel", "left_leg", "right_leg")
 
-ENV_SPECS: tuple[EnvSpec, ...] = (
-    EnvSpec("CartPole-v1", ("CartPole-v0",), ("x", "x_dot", "theta", "theta_dot"),
-            _pole_safe, epsilon=1.00, n_ss_update=100, penalty=-10.0, epochs=100, discrete=True),
-    EnvSpec("InvertedPendulum-v5", ("InvertedPendulum-v0", "InvertedPendulum-v2", "InvertedPendulum-v4"),
-            ("x", "theta", "x_dot", "theta_dot"),
-            _pole_safe, epsilon=0.90, n_ss_update=200, penalty=-10.0, epochs=100, discrete=False),
-    EnvSpec("LunarLander-v3", ("LunarLander-v2",), _LANDER_OBS,
-            _lander_safe, epsilon=0.85, n_ss_update=50, penalty=-100.0, epochs=200, discrete=True),
-    EnvSpec("LunarLanderContinuous-v3", ("LunarLanderContinuous-v2",), _LANDER_OBS,
-            _lander_safe, epsilon=1.00, n_ss_update=50, penalty=-200.0, epochs=200, discrete=False),
+ENV_SPECS: tuple[EnvSpec, ...] = (  # the paper's four environments
+    EnvSpec("CartPole-v1", ("x", "x_dot", "theta", "theta_dot"), _pole_safe,
+            epsilon=1.00, n_ss_update=100, penalty=-10.0, epochs=100, discrete=True, aliases=("CartPole-v0",)),
+    EnvSpec("InvertedPendulum-v5", ("x", "theta", "x_dot", "theta_dot"), _pole_safe,
+            epsilon=0.90, n_ss_update=200, penalty=-10.0, epochs=100, discrete=False,
+            aliases=("InvertedPendulum-v0", "InvertedPendulum-v2", "InvertedPendulum-v4")),
+    EnvSpec("LunarLander-v3", _LANDER_OBS, _lander_safe,
+            epsilon=0.85, n_ss_update=50, penalty=-100.0, epochs=200, discrete=True, aliases=("LunarLander-v2",)),
+    EnvSpec("LunarLanderContinuous-v3", _LANDER_OBS, _lander_safe,
+            epsilon=1.00, n_ss_update=50, penalty=-200.0, epochs=200, discrete=False,
+            aliases=("LunarLanderContinuous-v2",)),
 )
 
+_REGISTERED: dict[str, EnvSpec] = {}  # the users' specs (register_env), by gym_id
+_CHECKED: set[str] = set()  # the users' specs that passed check_env in this process
 
-class UnknownEnvError(ValueError):
-    pass
+
+def register_env(spec: EnvSpec) -> EnvSpec:
+    """Make a user's environment known to every script: its Table-1-style constraint and defaults.
+    Call it from the module named in `--env-id "module:Env-v0"` (that module also registers the env
+    with gymnasium, if gymnasium does not know it already). Raises EnvSpecError, in one line, for a
+    field that is wrong on its face; the rest (the observation names against the env's observation
+    space, the constraint on real observations) is checked when a script first resolves the id."""
+    where = f"register_env(EnvSpec({getattr(spec, 'gym_id', '?')!r}, ...))"
+    if not isinstance(spec, EnvSpec):
+        raise EnvSpecError(f"register_env takes a shield.EnvSpec, got {type(spec).__name__}")
+    if not (isinstance(spec.gym_id, str) and spec.gym_id and ":" not in spec.gym_id):
+        raise EnvSpecError(f"{where}: gym_id must be a gymnasium id such as 'MyEnv-v0' (no module part)")
+    names = spec.obs_names
+    if (isinstance(names, str) or not all(isinstance(n, str) and n for n in names)
+            or len(set(names)) != len(names) or not names):
+        raise EnvSpecError(f"{where}: obs_names must be distinct non-empty strings, one per observation dimension")
+    if not callable(spec.is_safe):
+        raise EnvSpecError(f"{where}: is_safe must be a function of the named observation returning a bool")
+    number = lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+    count = lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v > 0
+    checks = [("epsilon", number(spec.epsilon) and 0.0 <= spec.epsilon <= 1.0, "a number in [0, 1]"),
+              ("n_ss_update", count(spec.n_ss_update), "a positive integer"),
+              ("epochs", count(spec.epochs), "a positive integer"),
+              ("penalty", number(spec.penalty), "a finite number"),
+              ("discrete", isinstance(spec.discrete, (bool, np.bool_)), "True or False"),
+              ("aliases", not isinstance(spec.aliases, str) and all(isinstance(a, str) and ":" not in a
+                                                                   for a in spec.aliases), "a tuple of ids")]
+    for field, ok, what in checks:
+        if not ok:
+            raise EnvSpecError(f"{where}: {field} must be {what}, got {getattr(spec, field)!r}")
+    paper = {i for s in ENV_SPECS for i in (s.gym_id, *s.aliases)}
+    taken = paper & {spec.gym_id, *spec.aliases}
+    if taken:
+        raise EnvSpecError(f"{where}: {sorted(taken)[0]} is a paper environment; its defaults are flags "
+                           "(--epsilon, --penalty, ...)")
+    for other in list(_REGISTERED.values()):
+        if other.gym_id != spec.gym_id and {spec.gym_id, *spec.aliases} & {other.gym_id, *other.aliases}:
+            raise EnvSpecError(f"{where}: an id is already registered by EnvSpec({other.gym_id!r}, ...)")
+    spec = dataclasses.replace(spec, obs_names=tuple(names), aliases=tuple(spec.aliases))
+    _REGISTERED[spec.gym_id] = spec  # a module imported twice registers the same spec again
+    _CHECKED.discard(spec.gym_id)
+    return spec
+
+
+def check_env(spec: EnvSpec, steps: int = 20) -> None:
+    """What register_env cannot see: build the env, compare its spaces with the spec, and run the
+    constraint on the reset observation and `steps` random steps. Raises EnvSpecError in one line."""
+    try:
+        env = gym.make(spec.gym_id)
+    except Exception as e:
+        raise EnvSpecError(f"gymnasium cannot make {spec.gym_id!r} ({type(e).__name__}: {e}); register it with "
+                           "gymnasium.register in the same module") from None
+    try:
+        box = env.observation_space
+        if not (isinstance(box, gym.spaces.Box) and len(box.shape) == 1):
+            raise EnvSpecError(f"{spec.gym_id}: the shield needs a flat Box observation, got {box}")
+        if box.shape[0] != len(spec.obs_names):
+            raise EnvSpecError(f"{spec.gym_id}: obs_names has {len(spec.obs_names)} names, the observation has "
+                               f"{box.shape[0]} dimensions")
+        action = env.action_space
+        if spec.discrete != isinstance(action, gym.spaces.Discrete) or not (
+                isinstance(action, gym.spaces.Discrete) or (isinstance(action, gym.spaces.Box) and len(action.shape) == 1)):
+            raise EnvSpecError(f"{spec.gym_id}: discrete={spec.discrete}, but the action space is {action}")
+        action.seed(0)
+        obs, _ = env.reset(seed=0)
+        spec.safe(obs)
+        for _ in range(steps):
+            obs, _, terminated, truncated, _ = env.step(action.sample())
+            spec.safe(obs)
+            if terminated or truncated:
+                obs, _ = env.reset()
+    except EnvSpecError:
+        raise
+    except Exception as e:
+        raise EnvSpecError(f"{spec.gym_id}: a random-action check of the env failed: {type(e).__name__}: {e}") from None
+    finally:
+        env.close()
+
+
+def _import_module(module: str, env_id: str) -> None:
+    """Import the module part of `module:Env-v0`, as gymnasium.make does, with the current directory
+    on the path (where a user's file sits when a script is run from another directory)."""
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.append(os.getcwd())
+    try:
+        importlib.import_module(module)
+    except EnvSpecError as e:
+        raise EnvSpecError(f"{module}: {e}") from None
+    except ModuleNotFoundError as e:
+        if e.name == module or module.startswith(f"{e.name}."):
+            raise UnknownEnvError(f"--env-id {env_id!r}: no module {module!r} in the current directory or on "
+                                  "PYTHONPATH") from None
+        raise EnvSpecError(f"importing {module} for {env_id!r} failed: ModuleNotFoundError: {e}") from None
+    except Exception as e:
+        raise EnvSpecError(f"importing {module} for {env_id!r} failed: {type(e).__name__}: {e}") from None
 
 
 def supported_ids() -> list[str]:
-    return [i for s in ENV_SPECS for i in (*s.aliases, s.gym_id)]
+    return [i for s in (*ENV_SPECS, *_REGISTERED.values()) for i in (*s.aliases, s.gym_id)]
 
 
 def resolve_env(env_id: str, verbose: bool = True) -> EnvSpec:
-    """The spec for a paper id or its gymnasium 1.x successor; says so in one line when it maps."""
-    for spec in ENV_SPECS:
-        if env_id == spec.gym_id:
+    """The spec for a paper id or its gymnasium 1.x successor (one line says so when it maps), or for
+    a user's env: `module:Env-v0` imports `module`, whose import registers it. A user's spec is
+    checked against its env once per process (check_env)."""
+    if not isinstance(env_id, str):
+        raise UnknownEnvError(f"unknown env id {env_id!r}")
+    name = env_id
+    if ":" in env_id:
+        module, _, name = env_id.partition(":")
+        if not module or not name or ":" in name:
+            raise UnknownEnvError(f"--env-id {env_id!r}: write a user's env as 'module:Env-v0'")
+        _import_module(module, env_id)
+    for spec in (*ENV_SPECS, *_REGISTERED.values()):
+        if name == spec.gym_id or name in spec.aliases:
+            if name != spec.gym_id and verbose:
+                print(f"[shield] {name} maps to {spec.gym_id} in gymnasium {gym.__version__}", file=sys.stderr)
+            if spec.gym_id in _REGISTERED and spec.gym_id not in _CHECKED:
+                check_env(spec)
+                _CHECKED.add(spec.gym_id)
             return spec
-        if env_id in spec.aliases:
-            if verbose:
-                print(f"[shield] {env_id} maps to {spec.gym_id} in gymnasium {gym.__version__}", file=sys.stderr)
-            return spec
-    raise UnknownEnvError(f"unknown env id {env_id!r}; supported: {', '.join(supported_ids())}")
+    if ":" in env_id:
+        raise UnknownEnvError(f"--env-id {env_id!r}: importing {module} registered no EnvSpec for {name!r} "
+                              "(call shield.register_env(EnvSpec(...)) in it)")
+    raise UnknownEnvError(f"unknown env id {env_id!r} (a user's env is named 'module:Env-v0'); "
+                          f"supported: {', '.join(supported_ids())}")
 
 
 class SafetyWrapper(gym.Wrapper):

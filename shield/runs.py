@@ -243,6 +243,8 @@ def cli_main(args_class, script: str, validate, main) -> None:
     if checkpoint is not None and checkpoint["epoch"] >= args.epochs:
         print(f"{args.resume}: already finished ({checkpoint['epoch']} of {args.epochs} epochs)", file=sys.stderr)
         sys.exit(0)
+    from shield.envs import EnvSpecError
+
     enable_compile_cache()
     run_jax_inline()
     try:
@@ -252,6 +254,8 @@ def cli_main(args_class, script: str, validate, main) -> None:
         sys.exit(130)
     except NonFiniteError as e:
         fail(f"{e}; the last good state is in the run directory's {CHECKPOINT_NAME}", code=3)
+    except EnvSpecError as e:  # a user's constraint failed on an observation met in training
+        fail(f"{e}; the run stopped there (its checkpoints, if any, are intact)", code=1)
     except KeyboardInterrupt:
         fail("interrupted; the last checkpoint in the run directory is intact", code=130)
     except OSError as e:
