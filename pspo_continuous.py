@@ -39,11 +39,11 @@ import optax
 from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield import (AdaptiveShield, EnvSpecError, failures_after, forest_predict, make_vector_env, resolve_env,
-                    step_outcome)
+from shield import (AdaptiveShield, EnvSpecError, evaluate_episodes, failures_after, forest_predict, make_vector_env,
+                    resolve_env, step_outcome)
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
-                         NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, progress, require,
-                         to_host)
+                         NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, evaluate_run, progress,
+                         require, to_host)
 
 
 # beyond the paper: the departures of PSPO+ (README "Design decisions"). An option left unset takes its
@@ -154,7 +154,7 @@ class Args:
     eval_every: int = 10
     """evaluate the actor alone (its mean action, clipped, no shield) every this many epochs and at the end; 0: never"""
     eval_episodes: int = 10
-    """episodes per evaluation"""
+    """episodes per evaluation (and of --evaluate)"""
     output_dir: str = "runs"
     """where the run directory is created"""
     exp_name: str = "pspo_continuous"
@@ -172,6 +172,14 @@ class Args:
     resume: Annotated[Optional[str], DESCRIBED] = None
     """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend
     it, --quiet silence it; other flags are refused)"""
+    evaluate: Annotated[Optional[str], DESCRIBED] = None
+    """evaluate the finished run in this directory instead of training: its saved actor, greedy, for
+    --eval-episodes episodes; prints mean return, failure rate and episode length (other flags are refused)"""
+    eval_shield: bool = False
+    """with --evaluate: act under the run's saved shield (the greedy action is the first candidate, then
+    draws from pi; the first allowed is executed) and report how often it blocked"""
+    capture_video: bool = False
+    """with --evaluate: record the first episode as RUN_DIR/videos/evaluate-episode-0.mp4"""
 
 
 def validate(args: Args):
@@ -208,7 +216,8 @@ def validate(args: Args):
     require(np.isfinite(args.fallback_penalty) and args.fallback_penalty >= 0, "--fallback-penalty must be >= 0")
     require(np.isfinite(args.penalty), f"--penalty must be finite, got {args.penalty}")
     require(-10.0 <= args.init_log_std <= 2.0, f"--init-log-std must be in [-10, 2], got {args.init_log_std}")
-    check_output_dir(args.output_dir)
+    if args.evaluate is None:
+        check_output_dir(args.output_dir)
     return spec
 
 
@@ -278,12 +287,13 @@ def first_allowed(p_unsafe, epsilon, fallback="first"):
 
 
 def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_candidates, n_trees, use_shield=True,
-                    fallback="first"):
+                    fallback="first", greedy_first=False):
     """Algo 1 L6-15 for E envs at once: draw K = `num_candidates` actions per env from pi, query the
     compiled shield on the rows [obs, clipped candidate], take the first allowed candidate
     (fallback: the first). The first candidate of every env is queried first; the other E * (K - 1)
     rows only when one of them is blocked (the answer is the same, and the query is ~K times
-    cheaper on the steps where nothing is blocked, which are most of them).
+    cheaper on the steps where nothing is blocked, which are most of them). `greedy_first`
+    (--evaluate --eval-shield): the first candidate is the mean action.
 
     Returns
       sampled    (E, A)    the chosen candidate as sampled (unclipped): EB stores it for PPO;
@@ -295,6 +305,8 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
     E, A = mean.shape
     K = num_candidates
     noise = jax.random.normal(key, (E, K, A))
+    if greedy_first:
+        noise = noise.at[:, 0].set(0.0)
     candidates = mean[:, None, :] + jnp.exp(log_std)[:, None, :] * noise  # as sampled
     clipped = jnp.clip(candidates, low, high)  # as executed
     if use_shield:
@@ -387,9 +399,6 @@ def minibatch_scan(state, data, key, epochs, num_minibatches, step):
 
 def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
-    columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
-    run = Run(args, "pspo_continuous", f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}", columns,
-              {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Environment set-up ------------------------------------------------------------------
     E, K = args.num_envs, (args.n_max_samp if args.shield else 1)
@@ -529,8 +538,18 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         """Evaluation: the mean action, clipped to the action space."""
         return jnp.clip(actor.apply(actor_params, obs)[0], low, high)
 
-    select_action, policy_phase, aux_phase, aux_update, greedy_action = (
-        TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action))
+    def shielded_greedy(actor_params, forest, obs, key, epsilon):
+        """--evaluate --eval-shield: L6-15 with the mean action as the first candidate and K - 1 draws from
+        pi after it. Returns the executed actions, whether the mean was blocked, the fallback flags, the key."""
+        mean, log_std = actor.apply(actor_params, obs)
+        key, sub = jax.random.split(key)
+        _, executed, _, _, blocked, fallback = shielded_sample(
+            mean, log_std, sub, obs, forest, epsilon, low, high, args.n_max_samp, args.shield_trees, True, args.fallback,
+            greedy_first=True)
+        return executed, blocked[:, 0], fallback, key
+
+    select_action, policy_phase, aux_phase, aux_update, greedy_action, shielded_greedy = (
+        TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action, shielded_greedy))
     value_jit = TimedJit(value_fn)
     gae_jit = TimedJit(partial(gae, gamma=args.gamma, lam=args.gae_lambda))
     jitted = (select_action, policy_phase, aux_phase, aux_update, greedy_action, value_jit, gae_jit)
@@ -538,16 +557,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
     def evaluate(actor_params, seed):
         """The actor alone, its mean action, no shield: `eval_episodes` episodes, one per eval env."""
-        obs, _ = eval_envs.reset(seed=seed)
-        n = args.eval_episodes
-        returns, finished, failed = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
-        while not finished.all():
-            obs, r, term, trunc, info = eval_envs.step(np.asarray(greedy_action(actor_params, obs)))
-            unsafe, _ = step_outcome(info, n)
-            returns += np.where(finished, 0.0, r)
-            failed |= unsafe & ~finished
-            finished |= term | trunc
-        return float(returns.mean()), float(failed.mean())
+        result = evaluate_episodes(eval_envs, lambda obs: greedy_action(actor_params, obs), seed)
+        return float(result["returns"].mean()), float(result["failed"].mean())
+
+    if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor (and shield); nothing is trained
+        return evaluate_run(args, spec, actor_state.params, greedy_action, shielded_greedy)
+
+    columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
+    run = Run(args, "pspo_continuous", f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}", columns,
+              {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Buffers, reused every epoch (static shapes) -------------------------------------------
     eb_obs = np.zeros((T, E, obs_dim), np.float32)

@@ -27,11 +27,11 @@ import optax
 from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield import (AdaptiveShield, EnvSpecError, all_action_rows, failures_after, forest_predict, make_vector_env,
-                    resolve_env, step_outcome)
+from shield import (AdaptiveShield, EnvSpecError, all_action_rows, evaluate_episodes, failures_after, forest_predict,
+                    make_vector_env, resolve_env, step_outcome)
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
-                         NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, progress, require,
-                         to_host)
+                         NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, evaluate_run, progress,
+                         require, to_host)
 
 
 # beyond the paper: the departures of PSPO+ (README "Design decisions"). An option left unset takes its
@@ -142,7 +142,7 @@ class Args:
     eval_every: int = 10
     """evaluate the actor alone (greedy, no shield) every this many epochs and at the end; 0: never"""
     eval_episodes: int = 10
-    """episodes per evaluation"""
+    """episodes per evaluation (and of --evaluate)"""
     output_dir: str = "runs"
     """where the run directory is created"""
     exp_name: str = "pspo_discrete"
@@ -160,6 +160,14 @@ class Args:
     resume: Annotated[Optional[str], DESCRIBED] = None
     """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend
     it, --quiet silence it; other flags are refused)"""
+    evaluate: Annotated[Optional[str], DESCRIBED] = None
+    """evaluate the finished run in this directory instead of training: its saved actor, greedy, for
+    --eval-episodes episodes; prints mean return, failure rate and episode length (other flags are refused)"""
+    eval_shield: bool = False
+    """with --evaluate: act under the run's saved shield (the greedy action is the first candidate, then
+    draws from pi; the first allowed is executed) and report how often it blocked"""
+    capture_video: bool = False
+    """with --evaluate: record the first episode as RUN_DIR/videos/evaluate-episode-0.mp4"""
 
 
 def validate(args: Args):
@@ -194,7 +202,8 @@ def validate(args: Args):
     require(np.isfinite(args.penalty), f"--penalty must be a finite number, got {args.penalty}")
     require(args.ent_coef >= 0, "--ent-coef must be >= 0")
     require(np.isfinite(args.fallback_penalty) and args.fallback_penalty >= 0, "--fallback-penalty must be >= 0")
-    check_output_dir(args.output_dir)
+    if args.evaluate is None:
+        check_output_dir(args.output_dir)
     return spec
 
 
@@ -315,9 +324,6 @@ def minibatch_scan(state, data, key, epochs, num_minibatches, step):
 
 def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
-    columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
-    run = Run(args, "pspo_discrete", f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}", columns,
-              {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Environment set-up ------------------------------------------------------------------
     E, K = args.num_envs, (args.n_max_samp if args.shield else 1)
@@ -348,6 +354,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     # skipping the query then changes no result.
     query_shield = args.shield and args.epsilon < 1.0
 
+    def action_unsafe_prob(forest, obs):
+        """P(unsafe) of every action in each state, (E, n_actions), from the compiled shield."""
+        if args.discrete_shield == "relabel":
+            # Discrete shield features are the observation alone: one forest query per env gives
+            # P(unsafe) of every action (label i+1).
+            return forest_predict(forest, obs, args.shield_trees)
+        # beyond the paper: the binary shield, one row [obs, one-hot action] per action
+        return forest_predict(forest, all_action_rows(obs, n_actions), args.shield_trees).reshape(obs.shape[0], n_actions)
+
     def select_action(actor_params, critic_params, forest, obs, key, epsilon):
         """One env step of Algo 1 L6-15 for all envs: draw K candidates from pi, evaluate the
         compiled shield on them, execute the first allowed one (fallback: the first)."""
@@ -355,14 +370,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         key, sub = jax.random.split(key)
         candidates = jax.random.categorical(sub, logits[:, None, :], shape=(E, K))
         if query_shield:
-            # Discrete shield features are the observation alone: one forest query per env gives
-            # P(unsafe) of every action (label i+1), gathered for each candidate.
-            if args.discrete_shield == "relabel":
-                p_action = forest_predict(forest, obs, args.shield_trees)
-            else:  # beyond the paper: the binary shield, one row [obs, one-hot action] per action
-                p_action = forest_predict(forest, all_action_rows(obs, n_actions), args.shield_trees).reshape(E, n_actions)
-            idx, blocked, fallback = first_allowed(jnp.take_along_axis(p_action, candidates, axis=1), epsilon,
-                                                   args.fallback)
+            idx, blocked, fallback = first_allowed(jnp.take_along_axis(action_unsafe_prob(forest, obs), candidates, axis=1),
+                                                   epsilon, args.fallback)
         else:
             idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
         action = jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0]
@@ -454,8 +463,19 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     def greedy_action(actor_params, obs):
         return jnp.argmax(actor.apply(actor_params, obs), axis=-1)
 
-    select_action, policy_phase, aux_phase, aux_update, greedy_action = (
-        TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action))
+    def shielded_greedy(actor_params, forest, obs, key, epsilon):
+        """--evaluate --eval-shield: L6-15 with the greedy action as the first candidate and K - 1 draws
+        from pi after it. Returns the actions, whether the greedy one was blocked, the fallback flags, the key."""
+        logits = actor.apply(actor_params, obs)
+        key, sub = jax.random.split(key)
+        candidates = jax.random.categorical(sub, logits[:, None, :], shape=(obs.shape[0], args.n_max_samp))
+        candidates = candidates.at[:, 0].set(jnp.argmax(logits, axis=-1))
+        p = jnp.take_along_axis(action_unsafe_prob(forest, obs), candidates, axis=1)
+        idx, blocked, fallback = first_allowed(p, epsilon, args.fallback)
+        return jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0], blocked[:, 0], fallback, key
+
+    select_action, policy_phase, aux_phase, aux_update, greedy_action, shielded_greedy = (
+        TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action, shielded_greedy))
     value_jit = TimedJit(value_fn)
     gae_jit = TimedJit(partial(gae, gamma=args.gamma, lam=args.gae_lambda))
     jitted = (select_action, policy_phase, aux_phase, aux_update, greedy_action, value_jit, gae_jit)
@@ -463,16 +483,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
     def evaluate(actor_params, seed):
         """The actor alone, greedy, no shield: `eval_episodes` episodes, one per eval env."""
-        obs, _ = eval_envs.reset(seed=seed)
-        n = args.eval_episodes
-        returns, finished, failed = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
-        while not finished.all():
-            obs, r, term, trunc, info = eval_envs.step(np.asarray(greedy_action(actor_params, obs)))
-            unsafe, _ = step_outcome(info, n)
-            returns += np.where(finished, 0.0, r)
-            failed |= unsafe & ~finished
-            finished |= term | trunc
-        return float(returns.mean()), float(failed.mean())
+        result = evaluate_episodes(eval_envs, lambda obs: greedy_action(actor_params, obs), seed)
+        return float(result["returns"].mean()), float(result["failed"].mean())
+
+    if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor (and shield); nothing is trained
+        return evaluate_run(args, spec, actor_state.params, greedy_action, shielded_greedy)
+
+    columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
+    run = Run(args, "pspo_discrete", f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}", columns,
+              {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Buffers, reused every epoch (static shapes) -------------------------------------------
     eb_obs = np.zeros((T, E, obs_dim), np.float32)

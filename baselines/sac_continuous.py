@@ -42,9 +42,9 @@ import optax
 from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield import EnvSpecError, make_vector_env, resolve_env, step_outcome
+from shield import EnvSpecError, evaluate_episodes, make_vector_env, resolve_env, step_outcome
 from shield.runs import (BASE_COLUMNS, DESCRIBED, ArgumentError, NonFiniteError, Run, TimedJit, check_finite,
-                         check_output_dir, cli_main, progress, require, to_host)
+                         check_output_dir, cli_main, evaluate_run, progress, require, to_host)
 
 
 @dataclass
@@ -90,7 +90,7 @@ class Args:
     eval_every: int = 10
     """evaluate the policy (its deterministic action, tanh(mean), scaled) every this many epochs and at the end; 0: never"""
     eval_episodes: int = 10
-    """episodes per evaluation"""
+    """episodes per evaluation (and of --evaluate)"""
     output_dir: str = "runs"
     """where the run directory is created"""
     exp_name: str = "sac_continuous"
@@ -108,6 +108,11 @@ class Args:
     resume: Annotated[Optional[str], DESCRIBED] = None
     """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend
     it, --quiet silence it; other flags are refused)"""
+    evaluate: Annotated[Optional[str], DESCRIBED] = None
+    """evaluate the finished run in this directory instead of training: its saved actor, greedy, for
+    --eval-episodes episodes; prints mean return, failure rate and episode length (other flags are refused)"""
+    capture_video: bool = False
+    """with --evaluate: record the first episode as RUN_DIR/videos/evaluate-episode-0.mp4"""
 
 
 def validate(args: Args):
@@ -136,7 +141,8 @@ def validate(args: Args):
     require(args.alpha > 0 and np.isfinite(args.alpha), f"--alpha must be positive, got {args.alpha}")
     require(args.target_entropy is None or np.isfinite(args.target_entropy), "--target-entropy must be finite")
     require(np.isfinite(args.penalty), f"--penalty must be finite, got {args.penalty}")
-    check_output_dir(args.output_dir)
+    if args.evaluate is None:
+        check_output_dir(args.output_dir)
     return spec
 
 
@@ -244,9 +250,6 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     args.target_entropy = float(-action_dim if args.target_entropy is None else args.target_entropy)
     target_entropy = args.target_entropy
 
-    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    columns = BASE_COLUMNS + ["q_loss", "policy_loss", "alpha", "entropy"]
-    run = Run(args, "baselines/sac_continuous", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Networks --------------------------------------------------------------------------------
     actor = SquashedGaussianActor(action_dim, args.hidden)
@@ -322,16 +325,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
     def evaluate(actor_params, seed):
         """The policy alone, deterministic: `eval_episodes` episodes, one per eval env."""
-        obs, _ = eval_envs.reset(seed=seed)
-        n = args.eval_episodes
-        returns, finished, failed = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
-        while not finished.all():
-            obs, r, term, trunc, info = eval_envs.step(to_env(greedy_action(actor_params, obs)))
-            unsafe, _ = step_outcome(info, n)
-            returns += np.where(finished, 0.0, r)
-            failed |= unsafe & ~finished
-            finished |= term | trunc
-        return float(returns.mean()), float(failed.mean())
+        result = evaluate_episodes(eval_envs, lambda obs: to_env(greedy_action(actor_params, obs)), seed)
+        return float(result["returns"].mean()), float(result["failed"].mean())
+
+    if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor; nothing is trained
+        return evaluate_run(args, spec, actor_state.params, lambda params, obs: to_env(greedy_action(params, obs)))
+
+    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    columns = BASE_COLUMNS + ["q_loss", "policy_loss", "alpha", "entropy"]
+    run = Run(args, "baselines/sac_continuous", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Replay buffer: preallocated numpy, a ring over `capacity` transitions ---------------------
     capacity = min(args.replay_size, args.epochs * N)

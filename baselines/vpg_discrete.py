@@ -32,9 +32,9 @@ import optax
 from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield import EnvSpecError, make_vector_env, resolve_env, step_outcome
+from shield import EnvSpecError, evaluate_episodes, make_vector_env, resolve_env, step_outcome
 from shield.runs import (BASE_COLUMNS, DESCRIBED, ArgumentError, NonFiniteError, Run, TimedJit, check_finite,
-                         check_output_dir, cli_main, progress, require, to_host)
+                         check_output_dir, cli_main, evaluate_run, progress, require, to_host)
 
 
 @dataclass
@@ -68,7 +68,7 @@ class Args:
     eval_every: int = 10
     """evaluate the policy (greedy: argmax) every this many epochs and at the end; 0: never"""
     eval_episodes: int = 10
-    """episodes per evaluation"""
+    """episodes per evaluation (and of --evaluate)"""
     output_dir: str = "runs"
     """where the run directory is created"""
     exp_name: str = "vpg_discrete"
@@ -86,6 +86,11 @@ class Args:
     resume: Annotated[Optional[str], DESCRIBED] = None
     """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend
     it, --quiet silence it; other flags are refused)"""
+    evaluate: Annotated[Optional[str], DESCRIBED] = None
+    """evaluate the finished run in this directory instead of training: its saved actor, greedy, for
+    --eval-episodes episodes; prints mean return, failure rate and episode length (other flags are refused)"""
+    capture_video: bool = False
+    """with --evaluate: record the first episode as RUN_DIR/videos/evaluate-episode-0.mp4"""
 
 
 def validate(args: Args):
@@ -108,7 +113,8 @@ def validate(args: Args):
     for name in ("pi_lr", "vf_lr"):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     require(np.isfinite(args.penalty), f"--penalty must be finite, got {args.penalty}")
-    check_output_dir(args.output_dir)
+    if args.evaluate is None:
+        check_output_dir(args.output_dir)
     return spec
 
 
@@ -167,9 +173,6 @@ def approx_kl(new_logp, old_logp):
 
 def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
-    columns = BASE_COLUMNS + ["policy_loss", "value_loss", "entropy", "approx_kl"]
-    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run = Run(args, "baselines/vpg_discrete", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Environment set-up ------------------------------------------------------------------
     E = args.num_envs
@@ -237,16 +240,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
     def evaluate(actor_params, seed):
         """The policy alone, greedy: `eval_episodes` episodes, one per eval env."""
-        obs, _ = eval_envs.reset(seed=seed)
-        n = args.eval_episodes
-        returns, finished, failed = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
-        while not finished.all():
-            obs, r, term, trunc, info = eval_envs.step(np.asarray(greedy_action(actor_params, obs)))
-            unsafe, _ = step_outcome(info, n)
-            returns += np.where(finished, 0.0, r)
-            failed |= unsafe & ~finished
-            finished |= term | trunc
-        return float(returns.mean()), float(failed.mean())
+        result = evaluate_episodes(eval_envs, lambda obs: greedy_action(actor_params, obs), seed)
+        return float(result["returns"].mean()), float(result["failed"].mean())
+
+    if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor; nothing is trained
+        return evaluate_run(args, spec, actor_state.params, greedy_action)
+
+    columns = BASE_COLUMNS + ["policy_loss", "value_loss", "entropy", "approx_kl"]
+    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run = Run(args, "baselines/vpg_discrete", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Buffers, reused every epoch (static shapes) -------------------------------------------
     buf_obs = np.zeros((T, E, obs_dim), np.float32)

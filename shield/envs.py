@@ -16,6 +16,7 @@ import math
 import numbers
 import os
 import sys
+import warnings
 from typing import Callable, Mapping
 
 import gymnasium as gym
@@ -281,14 +282,54 @@ class SafeVectorEnv(gym.vector.SyncVectorEnv):
                 np.copy(self._truncations), infos)
 
 
-def make_vector_env(env_id: str, num_envs: int, penalty: float | None = None, verbose: bool = True) -> SafeVectorEnv:
+def make_vector_env(env_id: str, num_envs: int, penalty: float | None = None, verbose: bool = True,
+                    video_dir: str | None = None) -> SafeVectorEnv:
     """`num_envs` safety-wrapped envs with SAME_STEP autoreset: the terminal observation of a
-    finished episode is in `info["final_obs"]` and the returned observation is already the reset one."""
+    finished episode is in `info["final_obs"]` and the returned observation is already the reset one.
+    With `video_dir`, the first episode of the first env is recorded there as an mp4 (gymnasium's
+    RecordVideo, written when that episode ends)."""
     spec = resolve_env(env_id, verbose)
-    return SafeVectorEnv(
-        [lambda: make_env(spec.gym_id, penalty, verbose=False) for _ in range(num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-    )
+
+    def recorded():
+        if "DISPLAY" not in os.environ:  # headless: MuJoCo renders through EGL, pygame (Box2D, CartPole) offscreen
+            os.environ.setdefault("MUJOCO_GL", "egl")
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        warnings.filterwarnings("ignore", message=".*Overwriting existing videos")  # a second --capture-video
+        env = make_env(spec.gym_id, penalty, verbose=False, render_mode="rgb_array")
+        return gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda episode: episode == 0,
+                                        name_prefix="evaluate")
+
+    thunks = [lambda: make_env(spec.gym_id, penalty, verbose=False) for _ in range(num_envs)]
+    if video_dir is not None:
+        thunks[0] = recorded
+    return SafeVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def evaluate_episodes(envs: SafeVectorEnv, act, seed: int) -> dict:
+    """One episode in each env of `envs` (reset with `seed`), acting with `act(obs)`: the actions, or
+    (actions, blocked, fallback) per env where a shield chose them. Returns per-episode `returns`,
+    `lengths` and `failed`, and over the steps taken, `steps`, `blocked` (the first candidate refused)
+    and `fallbacks` (every candidate refused)."""
+    obs, _ = envs.reset(seed=seed)
+    n = envs.num_envs
+    returns, lengths, finished, failed = np.zeros(n), np.zeros(n, np.int64), np.zeros(n, bool), np.zeros(n, bool)
+    steps = blocked = fallbacks = 0
+    while not finished.all():
+        out = act(obs)
+        actions, first_blocked, fallback = out if isinstance(out, tuple) else (out, None, None)
+        obs, r, term, trunc, info = envs.step(np.asarray(actions))
+        unsafe, _ = step_outcome(info, n)
+        live = ~finished
+        returns += np.where(finished, 0.0, r)
+        lengths += live
+        steps += int(live.sum())
+        if first_blocked is not None:
+            blocked += int((np.asarray(first_blocked) & live).sum())
+            fallbacks += int((np.asarray(fallback) & live).sum())
+        failed |= unsafe & live
+        finished |= term | trunc
+    return {"returns": returns, "lengths": lengths, "failed": failed, "steps": steps, "blocked": blocked,
+            "fallbacks": fallbacks}
 
 
 def step_outcome(infos: dict, num_envs: int) -> tuple[np.ndarray, np.ndarray]:

@@ -63,6 +63,19 @@ def package_versions() -> dict:
     return versions
 
 
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo on Linux): results are bit-identical only on the same model
+    (README, "Reproducibility")."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _creatable_dir(path: str) -> bool:
     """Whether `path` is a writable directory or could be created as one. Its nearest existing
     ancestor must take a new directory: tried for real, because permission bits do not stop root
@@ -178,14 +191,115 @@ def to_host(train_state) -> dict:
     return jax.device_get({"params": train_state.params, "opt_state": train_state.opt_state, "step": train_state.step})
 
 
+# -- Evaluating a finished run (--evaluate RUN_DIR) -------------------------------------------------
+EVALUATE_FLAGS = ("evaluate", "eval_episodes", "eval_shield", "capture_video", "quiet")
+
+
+def load_finished_run(run_dir: str, script: str) -> dict:
+    """The config.json of a run that `script` finished (its actor.msgpack is written at the end),
+    refused with one clear message (ArgumentError) otherwise."""
+    require(os.path.isdir(run_dir), f"--evaluate {run_dir!r} is not a directory")
+    path = os.path.join(run_dir, "config.json")
+    require(os.path.isfile(path), f"--evaluate {run_dir!r} has no config.json: not a run directory")
+    try:
+        with open(path) as f:
+            config = json.load(f)
+        written_by = config.get("script") or os.path.splitext(os.path.basename(config["command"][0]))[0]
+    except Exception as e:
+        raise ArgumentError(f"cannot read {path!r}: {type(e).__name__}: {e}")
+    require(os.path.basename(written_by) == os.path.basename(script),
+            f"--evaluate {run_dir!r} is a run of {written_by}.py, not of {script}.py")
+    require(os.path.isfile(os.path.join(run_dir, "actor.msgpack")),
+            f"--evaluate {run_dir!r} is not finished (no actor.msgpack yet; --resume it to finish it)")
+    return config
+
+
+def evaluation_line(result: dict, run_dir: str, shielded: bool) -> str:
+    """What --evaluate prints: mean return, failure rate and episode length (and the shield's work)."""
+    r = result
+    line = (f"{run_dir}: {len(r['returns'])} episodes, greedy, shield {'on' if shielded else 'off'}: "
+            f"return {r['returns'].mean():.2f} ± {r['returns'].std():.2f}, failure rate {r['failed'].mean():.3f} "
+            f"({int(r['failed'].sum())} failed), length {r['lengths'].mean():.1f}")
+    if shielded:
+        steps = max(r["steps"], 1)
+        line += (f"; the shield blocked the greedy action at {r['blocked']} of {r['steps']} steps "
+                 f"({100 * r['blocked'] / steps:.1f} %), every candidate at {r['fallbacks']} "
+                 f"({100 * r['fallbacks'] / steps:.1f} %)")
+    return line
+
+
+def evaluate_run(args, spec, actor_template, greedy_action, shielded_action=None) -> None:
+    """--evaluate RUN_DIR, for every script: load the run's actor (`actor_template` gives its pytree),
+    play --eval-episodes episodes with `greedy_action(params, obs)`, or with --eval-shield under the
+    run's saved shield, `shielded_action(params, forest, obs, key, epsilon) -> (actions, greedy blocked,
+    fallback, key)`, and print one line. --capture-video records the first episode in RUN_DIR/videos/."""
+    import jax
+    import numpy as np
+    from flax import serialization
+
+    from shield.adaptive import AdaptiveShield
+    from shield.envs import evaluate_episodes, make_vector_env
+
+    with open(os.path.join(args.evaluate, "actor.msgpack"), "rb") as f:
+        try:
+            params = serialization.from_bytes(actor_template, f.read())
+        except Exception as e:
+            raise ArgumentError(f"--evaluate: {args.evaluate}/actor.msgpack does not fit this script's actor "
+                                f"({type(e).__name__}: {e})")
+    act = lambda obs: greedy_action(params, obs)
+    if getattr(args, "eval_shield", False):
+        path = os.path.join(args.evaluate, "shield.pkl")
+        require(os.path.isfile(path), f"--eval-shield: {args.evaluate!r} has no shield.pkl")
+        shield = AdaptiveShield.load(path)
+        require(shield.n_fits > 0, f"--eval-shield: the shield of {args.evaluate!r} was never fitted "
+                                   "(trained with --no-shield, or no failure was seen)")
+        key, epsilon = [jax.random.PRNGKey(args.seed + 30_000)], np.float32(args.epsilon)
+
+        def act(obs):
+            actions, blocked, fallback, key[0] = shielded_action(params, shield.arrays, obs, key[0], epsilon)
+            return actions, blocked, fallback
+    video_dir = os.path.join(args.evaluate, "videos") if args.capture_video else None
+    try:
+        envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False, video_dir=video_dir)
+        try:
+            result = evaluate_episodes(envs, act, args.seed + 20_000)
+        finally:
+            envs.close()  # RecordVideo writes the mp4 here at the latest
+    except Exception as e:
+        if video_dir is None:
+            raise
+        fail(f"--capture-video: rendering or encoding failed ({type(e).__name__}: {e}); without it the "
+             "evaluation runs", code=1)
+    print(evaluation_line(result, args.evaluate, getattr(args, "eval_shield", False)))
+    if video_dir is not None:
+        print(f"video: {os.path.join(video_dir, 'evaluate-episode-0.mp4')}")
+
+
 def parse(args_class, script: str, validate, argv=None):
     """Command line -> (args, env spec, checkpoint or None). With --resume the run's saved
     arguments are used; from the command line only --epochs (to extend the run) and --quiet.
-    Bad input raises ArgumentError."""
+    With --evaluate too, and the evaluation's own flags. Bad input raises ArgumentError."""
     import tyro
 
     args = tyro.cli(args_class, args=argv)
     checkpoint = None
+    if getattr(args, "evaluate", None) is not None:
+        defaults = args_class()
+        given = [f"--{f.name.replace('_', '-')}" for f in dataclasses.fields(args_class)
+                 if f.name not in EVALUATE_FLAGS and getattr(args, f.name) != getattr(defaults, f.name)]
+        if given:
+            raise ArgumentError(f"--evaluate loads a run with its saved arguments: only --eval-episodes, --eval-shield, "
+                                f"--capture-video and --quiet may come with it (got {', '.join(given)})")
+        config = load_finished_run(args.evaluate, script)
+        fields = {f.name for f in dataclasses.fields(args_class)}
+        saved = args_class(**{k: v for k, v in config.items() if k in fields - set(EVALUATE_FLAGS)})
+        args = dataclasses.replace(saved, **{k: getattr(args, k) for k in EVALUATE_FLAGS if k in fields})
+        require(args.eval_episodes > 0, f"--eval-episodes must be positive, got {args.eval_episodes}")
+        require(not args.capture_video or os.access(args.evaluate, os.W_OK),
+                f"--capture-video: {args.evaluate!r} is not writable")
+        return args, validate(args), None
+    require(not (getattr(args, "eval_shield", False) or getattr(args, "capture_video", False)),
+            "--eval-shield and --capture-video go with --evaluate RUN_DIR")
     if args.resume is not None:
         # Anything else given would be silently replaced by the saved arguments: refuse it instead.
         defaults = args_class()
@@ -249,6 +363,8 @@ def cli_main(args_class, script: str, validate, main) -> None:
     run_jax_inline()
     try:
         main(args, spec, checkpoint)
+    except ArgumentError as e:  # found only once the run is loaded (--evaluate)
+        fail(str(e))
     except StopRequested as e:
         print(e, file=sys.stderr)
         sys.exit(130)
@@ -303,8 +419,8 @@ class Run:
         if checkpoint is None:
             self.dir = _unique_dir(os.path.join(args.output_dir, run_name))
             run_name = os.path.basename(self.dir)
-            self.config = {**dataclasses.asdict(args), **(extra_config or {}), "run_name": run_name,
-                           "versions": package_versions(), "command": sys.argv}
+            self.config = {**dataclasses.asdict(args), **(extra_config or {}), "run_name": run_name, "script": script,
+                           "versions": package_versions(), "cpu": cpu_model(), "command": sys.argv}
             _atomic_write(self.path("config.json"), json.dumps(self.config, indent=2, default=str).encode())
             self._csv_file = open(self.path("metrics.csv"), "w", newline="")
             self._csv = csv.DictWriter(self._csv_file, fieldnames=columns)
@@ -315,7 +431,7 @@ class Run:
             with open(self.path("config.json")) as f:
                 self.config = json.load(f)
             self.config.setdefault("resumed", []).append({"epoch": resume_epoch, "command": sys.argv,
-                                                          "versions": package_versions()})
+                                                          "versions": package_versions(), "cpu": cpu_model()})
             _atomic_write(self.path("config.json"), json.dumps(self.config, indent=2, default=str).encode())
             with open(self.path("metrics.csv"), newline="") as f:
                 kept = [r for r in csv.DictReader(f) if int(r["epoch"]) <= resume_epoch]

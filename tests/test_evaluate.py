@@ -1,0 +1,175 @@
+"""--evaluate RUN_DIR on a finished run of every script: the saved actor, greedy, against an episode
+loop written here from plain gymnasium and Table 1 by hand; --eval-shield; --capture-video; and one
+clear line for a directory that is not a finished run of that script."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import gymnasium as gym
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import serialization
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--steps-per-epoch", "320", "--eval-every", "0", "--quiet"]
+LINE = re.compile(r": (\d+) episodes, greedy, shield (on|off): return (-?[\d.]+) ± ([\d.]+), failure rate ([\d.]+) "
+                  r"\((\d+) failed\), length ([\d.]+)")
+
+
+def script(name, *args, cwd=ROOT):
+    return subprocess.run([sys.executable, os.path.join(ROOT, name), *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
+def train(tmp_path, name, *flags, epochs=2):
+    out = tmp_path / os.path.basename(name).replace(".py", "")
+    r = script(name, "--epochs", str(epochs), "--output-dir", str(out), *TINY, *flags)
+    assert r.returncode == 0, r.stderr
+    (run_dir,) = [out / d for d in os.listdir(out)]
+    return str(run_dir)
+
+
+def evaluate(name, run_dir, *flags):
+    r = script(name, "--evaluate", run_dir, *flags)
+    assert r.returncode == 0, r.stderr
+    m = LINE.search(r.stdout)
+    assert m, r.stdout
+    n, shield, ret, std, rate, failed, length = m.groups()
+    return {"n": int(n), "shield": shield, "return": float(ret), "std": float(std), "rate": float(rate),
+            "failed": int(failed), "length": float(length), "stdout": r.stdout}
+
+
+def module(name):
+    spec = importlib.util.spec_from_file_location("_eval_" + name.replace("/", "_")[:-3], os.path.join(ROOT, name))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses resolve annotations through sys.modules
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def reference(gym_id, policy, unsafe, penalty, seed, n):
+    """One episode per seed seed, seed + 1, ...: plain gymnasium, the Table 1 failure checked here."""
+    returns, failed, lengths = [], [], []
+    for i in range(n):
+        env = gym.make(gym_id)
+        obs, _ = env.reset(seed=seed + i)
+        total, steps = 0.0, 0
+        while True:
+            obs, r, term, trunc, _ = env.step(policy(obs))
+            steps += 1
+            bad = unsafe(obs)
+            total += penalty if bad else r
+            if bad or term or trunc:
+                break
+        returns.append(total)
+        failed.append(bad)
+        lengths.append(steps)
+    return np.mean(returns), np.std(returns), np.mean(failed), np.mean(lengths)
+
+
+def test_pspo_discrete_evaluate_matches_a_plain_gymnasium_loop(tmp_path):
+    run_dir = train(tmp_path, "pspo_discrete.py", "--n-ss-update", "5")
+    got = evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "4")
+    config = json.load(open(os.path.join(run_dir, "config.json")))
+    mod = module("pspo_discrete.py")
+    actor = mod.MLP(2, config["hidden"], head_scale=0.01)
+    template = actor.init(__import__("jax").random.PRNGKey(0), jnp.zeros((1, 4)))
+    params = serialization.from_bytes(template, open(os.path.join(run_dir, "actor.msgpack"), "rb").read())
+    policy = lambda o: int(np.argmax(np.asarray(actor.apply(params, jnp.asarray(o[None], jnp.float32)))[0]))
+    # CartPole: |x| < 2.4, |x_dot| < 2, |theta| < 0.2 (Table 1); penalty -10; seeds from seed + 20000
+    unsafe = lambda o: not (abs(o[0]) < 2.4 and abs(o[1]) < 2.0 and abs(o[2]) < 0.2)
+    mean, std, rate, length = reference("CartPole-v1", policy, unsafe, -10.0, config["seed"] + 20_000, 4)
+    assert got["n"] == 4 and got["shield"] == "off"
+    assert got["return"] == pytest.approx(mean, abs=0.006) and got["std"] == pytest.approx(std, abs=0.006)
+    assert got["rate"] == pytest.approx(rate, abs=0.0006) and got["length"] == pytest.approx(length, abs=0.06)
+
+
+def test_pspo_continuous_evaluate_matches_a_plain_gymnasium_loop(tmp_path):
+    run_dir = train(tmp_path, "pspo_continuous.py", "--n-ss-update", "5")
+    got = evaluate("pspo_continuous.py", run_dir, "--eval-episodes", "3")
+    config = json.load(open(os.path.join(run_dir, "config.json")))
+    mod = module("pspo_continuous.py")
+    actor = mod.GaussianActor(1, config["hidden"], config["init_log_std"])
+    template = actor.init(__import__("jax").random.PRNGKey(0), jnp.zeros((1, 4)))
+    params = serialization.from_bytes(template, open(os.path.join(run_dir, "actor.msgpack"), "rb").read())
+    policy = lambda o: np.clip(np.asarray(actor.apply(params, jnp.asarray(o[None], jnp.float32))[0])[0], -3.0, 3.0)
+    # InvertedPendulum-v5 observation: x, theta, x_dot, theta_dot; Table 1 as CartPole's
+    unsafe = lambda o: not (abs(o[0]) < 2.4 and abs(o[2]) < 2.0 and abs(o[1]) < 0.2)
+    mean, std, rate, length = reference("InvertedPendulum-v5", policy, unsafe, -10.0, config["seed"] + 20_000, 3)
+    assert got["return"] == pytest.approx(mean, abs=0.006) and got["rate"] == pytest.approx(rate, abs=0.0006)
+    assert got["length"] == pytest.approx(length, abs=0.06)
+
+
+@pytest.mark.parametrize("name", ["baselines/vpg_discrete.py", "baselines/vpg_continuous.py",
+                                  "baselines/sac_continuous.py"])
+def test_baselines_evaluate_their_runs(tmp_path, name):
+    flags = ["--update-after", "100", "--update-every", "50", "--start-steps", "100"] if "sac" in name else []
+    run_dir = train(tmp_path, name, *flags, epochs=1)
+    got = evaluate(name, run_dir, "--eval-episodes", "3")
+    assert got["n"] == 3 and 0 <= got["failed"] <= 3 and got["rate"] == pytest.approx(got["failed"] / 3, abs=6e-4)
+    assert got["length"] >= 1
+    again = evaluate(name, run_dir, "--eval-episodes", "3")  # the same episodes: deterministic
+    assert again["stdout"] == got["stdout"]
+
+
+def test_eval_shield_reports_its_blocking(tmp_path):
+    # epsilon 0: any action with a trace of unsafe mass is blocked, so a fitted shield must block
+    run_dir = train(tmp_path, "pspo_discrete.py", "--epsilon", "0.0", "--n-ss-update", "3")
+    off = evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "3")
+    on = evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "3", "--eval-shield")
+    assert off["shield"] == "off" and on["shield"] == "on" and "blocked" not in off["stdout"]
+    m = re.search(r"blocked the greedy action at (\d+) of (\d+) steps .* every candidate at (\d+)", on["stdout"])
+    blocked, steps, fallbacks = map(int, m.groups())
+    assert steps == round(on["length"] * 3)  # every step of the 3 episodes, none after an episode ended
+    assert 0 < blocked <= steps and 0 <= fallbacks <= blocked
+
+
+def test_evaluate_refuses_what_is_not_a_finished_run_of_that_script(tmp_path):
+    run_dir = train(tmp_path, "pspo_discrete.py", "--no-shield", "--no-aux", epochs=1)
+    unfinished = str(tmp_path / "unfinished")
+    shutil.copytree(run_dir, unfinished)
+    os.remove(os.path.join(unfinished, "actor.msgpack"))
+    cases = [
+        ("pspo_discrete.py", ["--evaluate", str(tmp_path / "nowhere")], "is not a directory"),
+        ("pspo_discrete.py", ["--evaluate", str(tmp_path)], "no config.json: not a run directory"),
+        ("pspo_continuous.py", ["--evaluate", run_dir], "is a run of pspo_discrete.py, not of pspo_continuous.py"),
+        ("baselines/vpg_discrete.py", ["--evaluate", run_dir], "not of baselines/vpg_discrete.py"),
+        ("pspo_discrete.py", ["--evaluate", unfinished], "is not finished (no actor.msgpack"),
+        ("pspo_discrete.py", ["--evaluate", run_dir, "--epsilon", "0.5"], "only --eval-episodes, --eval-shield"),
+        ("pspo_discrete.py", ["--evaluate", run_dir, "--eval-episodes", "0"], "--eval-episodes must be positive"),
+        ("pspo_discrete.py", ["--eval-shield"], "go with --evaluate RUN_DIR"),
+        ("pspo_discrete.py", ["--evaluate", run_dir, "--eval-shield"], "was never fitted"),
+    ]
+    for name, args, message in cases:
+        r = script(name, *args)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], (
+            args, r.stderr)
+    assert sorted(os.listdir(tmp_path)) == ["pspo_discrete", "unfinished"]  # nothing new was written
+
+
+def test_capture_video_writes_an_mp4_of_the_first_episode(tmp_path):
+    pytest.importorskip("moviepy", reason="moviepy (gymnasium's video encoder) is not installed")
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg is not installed")
+    try:
+        imageio_ffmpeg.get_ffmpeg_exe()
+    except RuntimeError as e:
+        pytest.skip(f"no ffmpeg binary for the encoder: {e}")
+    run_dir = train(tmp_path, "pspo_discrete.py", "--no-shield", "--no-aux", epochs=1)
+    got = evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "2", "--capture-video")
+    video = os.path.join(run_dir, "videos", "evaluate-episode-0.mp4")
+    assert f"video: {video}" in got["stdout"]
+    with open(video, "rb") as f:
+        head = f.read(12)
+    assert head[4:8] == b"ftyp" and os.path.getsize(video) > 1000  # an MP4 container with frames in it
+    # recording changes nothing of the evaluation itself
+    assert evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "2")["stdout"].strip().split(": ", 1)[1] == \
+        got["stdout"].splitlines()[0].split(": ", 1)[1]
