@@ -324,6 +324,10 @@ def minibatch_scan(state, data, key, epochs, num_minibatches, step):
 
 def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
+    if args.evaluate is None:  # --evaluate RUN_DIR writes nothing
+        columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
+        run = Run(args, "pspo_discrete", f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}", columns,
+                  {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Environment set-up ------------------------------------------------------------------
     E, K = args.num_envs, (args.n_max_samp if args.shield else 1)
@@ -488,10 +492,6 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
     if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor (and shield); nothing is trained
         return evaluate_run(args, spec, actor_state.params, greedy_action, shielded_greedy)
-
-    columns = BASE_COLUMNS + SHIELD_COLUMNS + PPO_COLUMNS + AUX_COLUMNS
-    run = Run(args, "pspo_discrete", f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}", columns,
-              {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Buffers, reused every epoch (static shapes) -------------------------------------------
     eb_obs = np.zeros((T, E, obs_dim), np.float32)

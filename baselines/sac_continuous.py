@@ -250,6 +250,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     args.target_entropy = float(-action_dim if args.target_entropy is None else args.target_entropy)
     target_entropy = args.target_entropy
 
+    if args.evaluate is None:  # --evaluate RUN_DIR writes nothing
+        run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        columns = BASE_COLUMNS + ["q_loss", "policy_loss", "alpha", "entropy"]
+        run = Run(args, "baselines/sac_continuous", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Networks --------------------------------------------------------------------------------
     actor = SquashedGaussianActor(action_dim, args.hidden)
@@ -330,10 +334,6 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
     if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor; nothing is trained
         return evaluate_run(args, spec, actor_state.params, lambda params, obs: to_env(greedy_action(params, obs)))
-
-    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    columns = BASE_COLUMNS + ["q_loss", "policy_loss", "alpha", "entropy"]
-    run = Run(args, "baselines/sac_continuous", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Replay buffer: preallocated numpy, a ring over `capacity` transitions ---------------------
     capacity = min(args.replay_size, args.epochs * N)

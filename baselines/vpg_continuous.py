@@ -200,6 +200,10 @@ def approx_kl(new_logp, old_logp):
 
 def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
+    if args.evaluate is None:  # --evaluate RUN_DIR writes nothing
+        columns = BASE_COLUMNS + ["policy_loss", "value_loss", "entropy", "approx_kl"]
+        run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run = Run(args, "baselines/vpg_continuous", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Environment set-up ------------------------------------------------------------------
     E = args.num_envs
@@ -280,10 +284,6 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
     if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor; nothing is trained
         return evaluate_run(args, spec, actor_state.params, greedy_action)
-
-    columns = BASE_COLUMNS + ["policy_loss", "value_loss", "entropy", "approx_kl"]
-    run_name = f"{spec.gym_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run = Run(args, "baselines/vpg_continuous", run_name, columns, {"gym_id": spec.gym_id}, checkpoint)
 
     # -- Buffers, reused every epoch (static shapes) -------------------------------------------
     buf_obs = np.zeros((T, E, obs_dim), np.float32)

@@ -105,11 +105,13 @@ class GridError(Exception):
 
 
 # -- Environments ---------------------------------------------------------------------------------
-def child_environment() -> dict:
+def child_environment(env: str) -> dict:
     """The training processes run in the repository; a user's env module (`--envs my_envs:MyEnv-v0`) is
-    found from the directory the runner was started in, so that directory goes on their PYTHONPATH."""
-    path = os.pathsep.join(p for p in (os.getcwd(), os.environ.get("PYTHONPATH")) if p)
-    return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path}
+    found from the directory the runner was started in, so that directory ends their PYTHONPATH."""
+    environ = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    if ":" in env:
+        environ["PYTHONPATH"] = os.pathsep.join(p for p in (os.environ.get("PYTHONPATH"), os.getcwd()) if p)
+    return environ
 
 
 _SPECS = None
@@ -523,7 +525,7 @@ class Runner:
             log.flush()
             proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                     start_new_session=True, pass_fds=(fd,),
-                                    env=child_environment())
+                                    env=child_environment(job.env))
         except BaseException:
             os.close(fd)
             raise
@@ -540,7 +542,7 @@ class Runner:
         os.close(fd)
         seed_dir = job.seed_dir(self.root)
         status = run_status(seed_dir, job.epochs)
-        name = f"{job.env}/{job.cell}/seed{job.seed}"
+        name = f"{env_dir(job.env)}/{job.cell}/seed{job.seed}"
         if status.state == "finished":
             self.done.append(job)
             self.echo(f"done     {name}")
@@ -559,7 +561,7 @@ class Runner:
             status, conflict = classify(job, self.root)
             if conflict:
                 self.failed.append(job)
-                self.echo(f"FAILED   {job.env}/{job.cell}/seed{job.seed}: {conflict}")
+                self.echo(f"FAILED   {env_dir(job.env)}/{job.cell}/seed{job.seed}: {conflict}")
             elif status.state == "finished":
                 finished += 1
             else:
@@ -575,7 +577,7 @@ class Runner:
             while self.running or (pending and not self.stops):
                 while pending and not self.stops and len(self.running) < self.workers:
                     job = pending.popleft()
-                    name = f"{job.env}/{job.cell}/seed{job.seed}"
+                    name = f"{env_dir(job.env)}/{job.cell}/seed{job.seed}"
                     try:
                         what = self._start(job)
                     except (GridError, OSError) as e:
@@ -602,7 +604,7 @@ class Runner:
             bar.close()
         total_done = finished + len(self.done)
         print(f"{total_done}/{len(self.jobs)} runs finished under {self.root}"
-              + (f"; {len(self.failed)} failed: " + ", ".join(f"{j.env}/{j.cell}/seed{j.seed}" for j in self.failed)
+              + (f"; {len(self.failed)} failed: " + ", ".join(f"{env_dir(j.env)}/{j.cell}/seed{j.seed}" for j in self.failed)
                  if self.failed else "")
               + (f"; {len(self.skipped)} busy (held by another process)" if self.skipped else ""), file=sys.stderr)
         if self.stops:
@@ -669,9 +671,9 @@ def check_commands(jobs, root: str) -> None:
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
                 parse(module.Args, os.path.splitext(os.path.basename(job.script))[0], module.validate, argv)
         except ArgumentError as e:
-            raise GridError(f"{job.env}/{job.cell}: `{shown}` would be refused: {e}") from None
+            raise GridError(f"{env_dir(job.env)}/{job.cell}: `{shown}` would be refused: {e}") from None
         except SystemExit as e:
-            raise GridError(f"{job.env}/{job.cell}: `{shown}` would be refused: {_refusal(err.getvalue())}") from None
+            raise GridError(f"{env_dir(job.env)}/{job.cell}: `{shown}` would be refused: {_refusal(err.getvalue())}") from None
 
 
 def log_invocation(root: str, jobs, argv, script: str = __file__) -> None:
@@ -765,7 +767,7 @@ def main(argv=None) -> int:
             else:
                 what, cmd = status.describe(job.epochs), job.start_command(root, track=args.track,
                                                                            checkpoint_every=args.checkpoint_every)
-            print(f"# {job.env}/{job.cell}/seed{job.seed}: {what}")
+            print(f"# {env_dir(job.env)}/{job.cell}/seed{job.seed}: {what}")
             if cmd:
                 print(shlex.join(cmd))
         return 0

@@ -22,7 +22,7 @@ import shlex
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from run_grid import ALGOS, GridError, Runner, env_spec, log_invocation, plan  # noqa: E402
+from run_grid import ALGOS, GridError, Runner, env_dir, env_spec, log_invocation, plan  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
         return 0
     root = os.path.abspath(args.root)
     log_invocation(root, jobs, argv, script=__file__)
-    print(f"{jobs[0].env}/{jobs[0].cell}/seed{jobs[0].seed} under {root}", file=sys.stderr)
+    print(f"{env_dir(jobs[0].env)}/{jobs[0].cell}/seed{jobs[0].seed} under {root}", file=sys.stderr)
     rc = Runner(jobs, root, workers=1, track=args.track, progress=False).run()
     log = os.path.join(jobs[0].seed_dir(root), "log.txt")
     print(f"log: {log}; command: {shlex.join(['python', 'benchmarks/sweep_entry.py', *argv])}", file=sys.stderr)

@@ -163,10 +163,14 @@ def check_env(spec: EnvSpec, steps: int = 20) -> None:
             raise EnvSpecError(f"{spec.gym_id}: discrete={spec.discrete}, but the action space is {action}")
         action.seed(0)
         obs, _ = env.reset(seed=0)
-        spec.safe(obs)
-        for _ in range(steps):
-            obs, _, terminated, truncated, _ = env.step(action.sample())
+        for i in range(steps + 1):
+            if np.shape(obs) != box.shape:
+                raise EnvSpecError(f"{spec.gym_id}: {'reset' if i == 0 else 'step'} returned an observation of shape "
+                                   f"{np.shape(obs)}, its observation space says {box.shape}")
             spec.safe(obs)
+            if i == steps:
+                break
+            obs, _, terminated, truncated, _ = env.step(action.sample())
             if terminated or truncated:
                 obs, _ = env.reset()
     except EnvSpecError:

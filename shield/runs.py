@@ -65,7 +65,7 @@ def package_versions() -> dict:
 
 def cpu_model() -> str:
     """The CPU's model name (/proc/cpuinfo on Linux): results are bit-identical only on the same model
-    (README, "Reproducibility")."""
+    with the same number of cores (README, "Reproducibility")."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
@@ -74,6 +74,14 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def usable_cpus() -> int:
+    """The cores this process may run on: XLA splits its work by them, so they enter the results too."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _creatable_dir(path: str) -> bool:
@@ -209,8 +217,11 @@ def load_finished_run(run_dir: str, script: str) -> dict:
         raise ArgumentError(f"cannot read {path!r}: {type(e).__name__}: {e}")
     require(os.path.basename(written_by) == os.path.basename(script),
             f"--evaluate {run_dir!r} is a run of {written_by}.py, not of {script}.py")
-    require(os.path.isfile(os.path.join(run_dir, "actor.msgpack")),
-            f"--evaluate {run_dir!r} is not finished (no actor.msgpack yet; --resume it to finish it)")
+    if not os.path.isfile(os.path.join(run_dir, "actor.msgpack")):
+        require(not os.path.isfile(os.path.join(run_dir, CHECKPOINT_NAME)),
+                f"--evaluate {run_dir!r} is not finished (no actor.msgpack yet; --resume it to finish it)")
+        raise ArgumentError(f"--evaluate {run_dir!r} keeps no saved actor (no actor.msgpack, no checkpoint: the "
+                            "committed results/ runs hold only metrics.csv and config.json)")
     return config
 
 
@@ -238,7 +249,7 @@ def evaluate_run(args, spec, actor_template, greedy_action, shielded_action=None
     from flax import serialization
 
     from shield.adaptive import AdaptiveShield
-    from shield.envs import evaluate_episodes, make_vector_env
+    from shield.envs import EnvSpecError, evaluate_episodes, make_vector_env
 
     with open(os.path.join(args.evaluate, "actor.msgpack"), "rb") as f:
         try:
@@ -250,7 +261,10 @@ def evaluate_run(args, spec, actor_template, greedy_action, shielded_action=None
     if getattr(args, "eval_shield", False):
         path = os.path.join(args.evaluate, "shield.pkl")
         require(os.path.isfile(path), f"--eval-shield: {args.evaluate!r} has no shield.pkl")
-        shield = AdaptiveShield.load(path)
+        try:
+            shield = AdaptiveShield.load(path)
+        except Exception as e:  # any unpickling failure means the same thing to the user
+            raise ArgumentError(f"--eval-shield: cannot read {path!r}: {type(e).__name__}: {e}")
         require(shield.n_fits > 0, f"--eval-shield: the shield of {args.evaluate!r} was never fitted "
                                    "(trained with --no-shield, or no failure was seen)")
         key, epsilon = [jax.random.PRNGKey(args.seed + 30_000)], np.float32(args.epsilon)
@@ -265,6 +279,8 @@ def evaluate_run(args, spec, actor_template, greedy_action, shielded_action=None
             result = evaluate_episodes(envs, act, args.seed + 20_000)
         finally:
             envs.close()  # RecordVideo writes the mp4 here at the latest
+    except (ArgumentError, EnvSpecError):
+        raise
     except Exception as e:
         if video_dir is None:
             raise
@@ -420,7 +436,7 @@ class Run:
             self.dir = _unique_dir(os.path.join(args.output_dir, run_name))
             run_name = os.path.basename(self.dir)
             self.config = {**dataclasses.asdict(args), **(extra_config or {}), "run_name": run_name, "script": script,
-                           "versions": package_versions(), "cpu": cpu_model(), "command": sys.argv}
+                           "versions": package_versions(), "cpu": cpu_model(), "cpus": usable_cpus(), "command": sys.argv}
             _atomic_write(self.path("config.json"), json.dumps(self.config, indent=2, default=str).encode())
             self._csv_file = open(self.path("metrics.csv"), "w", newline="")
             self._csv = csv.DictWriter(self._csv_file, fieldnames=columns)
@@ -431,7 +447,8 @@ class Run:
             with open(self.path("config.json")) as f:
                 self.config = json.load(f)
             self.config.setdefault("resumed", []).append({"epoch": resume_epoch, "command": sys.argv,
-                                                          "versions": package_versions(), "cpu": cpu_model()})
+                                                          "versions": package_versions(), "cpu": cpu_model(),
+                                                          "cpus": usable_cpus()})
             _atomic_write(self.path("config.json"), json.dumps(self.config, indent=2, default=str).encode())
             with open(self.path("metrics.csv"), newline="") as f:
                 kept = [r for r in csv.DictReader(f) if int(r["epoch"]) <= resume_epoch]

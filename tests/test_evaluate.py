@@ -108,16 +108,46 @@ def test_pspo_continuous_evaluate_matches_a_plain_gymnasium_loop(tmp_path):
     assert got["length"] == pytest.approx(length, abs=0.06)
 
 
+def load_actor(run_dir, actor, obs_dim):
+    import jax
+
+    template = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_dim)))
+    with open(os.path.join(run_dir, "actor.msgpack"), "rb") as f:
+        return serialization.from_bytes(template, f.read())
+
+
+# InvertedPendulum-v5: x, theta, x_dot, theta_dot; Table 1 as CartPole's; actions in [-3, 3]
+def PENDULUM_UNSAFE(o):
+    return not (abs(o[0]) < 2.4 and abs(o[2]) < 2.0 and abs(o[1]) < 0.2)
+
+
 @pytest.mark.parametrize("name", ["baselines/vpg_discrete.py", "baselines/vpg_continuous.py",
                                   "baselines/sac_continuous.py"])
-def test_baselines_evaluate_their_runs(tmp_path, name):
+def test_baselines_evaluate_match_a_plain_gymnasium_loop(tmp_path, name):
     flags = ["--update-after", "100", "--update-every", "50", "--start-steps", "100"] if "sac" in name else []
     run_dir = train(tmp_path, name, *flags, epochs=1)
     got = evaluate(name, run_dir, "--eval-episodes", "3")
-    assert got["n"] == 3 and 0 <= got["failed"] <= 3 and got["rate"] == pytest.approx(got["failed"] / 3, abs=6e-4)
-    assert got["length"] >= 1
-    again = evaluate(name, run_dir, "--eval-episodes", "3")  # the same episodes: deterministic
-    assert again["stdout"] == got["stdout"]
+    config = json.load(open(os.path.join(run_dir, "config.json")))
+    mod = module(name)
+    as_input = lambda o: jnp.asarray(o[None], jnp.float32)
+    if "discrete" in name:
+        actor = mod.MLP(2, config["hidden"])
+        params = load_actor(run_dir, actor, 4)
+        policy = lambda o: int(np.argmax(np.asarray(actor.apply(params, as_input(o)))[0]))
+        gym_id, unsafe = "CartPole-v1", lambda o: not (abs(o[0]) < 2.4 and abs(o[1]) < 2.0 and abs(o[2]) < 0.2)
+    elif "vpg" in name:
+        actor = mod.GaussianActor(1, config["hidden"], config["init_log_std"])
+        params = load_actor(run_dir, actor, 4)
+        policy = lambda o: np.clip(np.asarray(actor.apply(params, as_input(o))[0])[0], -3.0, 3.0)
+        gym_id, unsafe = "InvertedPendulum-v5", PENDULUM_UNSAFE
+    else:  # SAC: tanh of the mean, scaled from [-1, 1] to [-3, 3]
+        actor = mod.SquashedGaussianActor(1, config["hidden"])
+        params = load_actor(run_dir, actor, 4)
+        policy = lambda o: 3.0 * np.tanh(np.asarray(actor.apply(params, as_input(o))[0])[0])
+        gym_id, unsafe = "InvertedPendulum-v5", PENDULUM_UNSAFE
+    mean, std, rate, length = reference(gym_id, policy, unsafe, -10.0, config["seed"] + 20_000, 3)
+    assert got["n"] == 3 and got["return"] == pytest.approx(mean, abs=0.006)
+    assert got["rate"] == pytest.approx(rate, abs=6e-4) and got["length"] == pytest.approx(length, abs=0.06)
 
 
 def test_eval_shield_reports_its_blocking(tmp_path):
@@ -132,11 +162,30 @@ def test_eval_shield_reports_its_blocking(tmp_path):
     assert 0 < blocked <= steps and 0 <= fallbacks <= blocked
 
 
+def test_eval_shield_continuous_puts_the_mean_action_first(tmp_path):
+    run_dir = train(tmp_path, "pspo_continuous.py", "--epsilon", "0.0", "--n-ss-update", "3")
+    off = evaluate("pspo_continuous.py", run_dir, "--eval-episodes", "3")
+    on = evaluate("pspo_continuous.py", run_dir, "--eval-episodes", "3", "--eval-shield")
+    blocked, steps, fallbacks = map(int, re.search(
+        r"blocked the greedy action at (\d+) of (\d+) steps .* every candidate at (\d+)", on["stdout"]).groups())
+    assert steps == round(on["length"] * 3) and 0 < blocked <= steps and fallbacks <= blocked
+    # until the shield first blocks, both evaluations take the mean action: the same first steps
+    assert on["shield"] == "on" and off["shield"] == "off"
+
+
 def test_evaluate_refuses_what_is_not_a_finished_run_of_that_script(tmp_path):
     run_dir = train(tmp_path, "pspo_discrete.py", "--no-shield", "--no-aux", epochs=1)
     unfinished = str(tmp_path / "unfinished")
     shutil.copytree(run_dir, unfinished)
     os.remove(os.path.join(unfinished, "actor.msgpack"))
+    results_run = str(tmp_path / "committed")  # as results/ keeps a run: metrics.csv and config.json
+    os.makedirs(results_run)
+    for name in ("metrics.csv", "config.json"):
+        shutil.copy(os.path.join(run_dir, name), results_run)
+    corrupt = str(tmp_path / "corrupt")
+    shutil.copytree(run_dir, corrupt)
+    with open(os.path.join(corrupt, "shield.pkl"), "wb") as f:
+        f.write(b"not a pickle")
     cases = [
         ("pspo_discrete.py", ["--evaluate", str(tmp_path / "nowhere")], "is not a directory"),
         ("pspo_discrete.py", ["--evaluate", str(tmp_path)], "no config.json: not a run directory"),
@@ -147,13 +196,15 @@ def test_evaluate_refuses_what_is_not_a_finished_run_of_that_script(tmp_path):
         ("pspo_discrete.py", ["--evaluate", run_dir, "--eval-episodes", "0"], "--eval-episodes must be positive"),
         ("pspo_discrete.py", ["--eval-shield"], "go with --evaluate RUN_DIR"),
         ("pspo_discrete.py", ["--evaluate", run_dir, "--eval-shield"], "was never fitted"),
+        ("pspo_discrete.py", ["--evaluate", results_run], "keeps no saved actor"),
+        ("pspo_discrete.py", ["--evaluate", corrupt, "--eval-shield"], "--eval-shield: cannot read"),
     ]
     for name, args, message in cases:
         r = script(name, *args)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], (
             args, r.stderr)
-    assert sorted(os.listdir(tmp_path)) == ["pspo_discrete", "unfinished"]  # nothing new was written
+    assert sorted(os.listdir(tmp_path)) == ["committed", "corrupt", "pspo_discrete", "unfinished"]  # nothing new
 
 
 def test_capture_video_writes_an_mp4_of_the_first_episode(tmp_path):

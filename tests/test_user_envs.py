@@ -38,13 +38,21 @@ def user_dir(tmp_path):
 
 @pytest.fixture
 def registry():
-    """Registrations made by a test are undone after it (the registry is per process)."""
+    """Registrations made by a test are undone after it (the registries are per process): ours,
+    gymnasium's, and the user modules imported."""
     saved, checked = dict(shield_envs._REGISTERED), set(shield_envs._CHECKED)
+    gym_ids, modules = set(gym.envs.registry), set(sys.modules)
     yield
     shield_envs._REGISTERED.clear()
     shield_envs._REGISTERED.update(saved)
     shield_envs._CHECKED.clear()
     shield_envs._CHECKED.update(checked)
+    for gym_id in set(gym.envs.registry) - gym_ids:
+        del gym.envs.registry[gym_id]
+    for name in set(sys.modules) - modules:  # the user's files only, not a library imported meanwhile
+        where = getattr(sys.modules[name], "__file__", None) or ""
+        if where and not where.startswith((sys.prefix, ROOT, os.path.dirname(os.__file__))):
+            del sys.modules[name]
 
 
 def run(cwd, *cmd):
@@ -146,7 +154,7 @@ def test_bad_spec_is_refused_in_one_line_before_anything_is_written(user_dir, ca
     assert not out.exists()
 
 
-def test_missing_module_and_bad_ids(user_dir, monkeypatch):
+def test_missing_module_and_bad_ids(user_dir, registry, monkeypatch):
     monkeypatch.chdir(user_dir)
     with pytest.raises(UnknownEnvError, match="no module 'not_there'"):
         resolve_env("not_there:X-v0")
