@@ -6,13 +6,16 @@ from __future__ import annotations
 import pickle
 import time
 from functools import partial
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from sklearn.ensemble import RandomForestClassifier
 
 from shield.forest import ForestArrays, capacities, export_forest, forest_predict
+
+if TYPE_CHECKING:
+    from sklearn.ensemble import RandomForestClassifier
 
 
 def one_hot_features(obs, actions, n_actions: int, xp=np):
@@ -199,6 +202,9 @@ class AdaptiveShield:
     def fit(self) -> dict:
         """Refit the forest on the memory (Algo 1 line 27) and re-export the compiled predictor.
         With no unsafe sample yet there is nothing to learn: everything stays allowed."""
+        # sklearn (~0.8 s to import) is loaded at the first fit, not at start-up, and outside the fit's clock
+        from sklearn.ensemble import RandomForestClassifier
+
         start = time.perf_counter()
         fitted = False
         if self._n_unsafe > 0:
