@@ -273,6 +273,14 @@ def evaluate_run(args, spec, actor_template, greedy_action, shielded_action=None
             actions, blocked, fallback, key[0] = shielded_action(params, shield.arrays, obs, key[0], epsilon)
             return actions, blocked, fallback
     video_dir = os.path.join(args.evaluate, "videos") if args.capture_video else None
+    if video_dir is not None:
+        import gymnasium as gym
+
+        probe = gym.make(spec.gym_id)
+        modes = probe.metadata.get("render_modes", [])
+        probe.close()
+        require("rgb_array" in modes, f"--capture-video: {spec.gym_id} cannot render frames (its render_modes are "
+                                      f"{modes}; recording needs 'rgb_array')")
     try:
         envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False, video_dir=video_dir)
         try:

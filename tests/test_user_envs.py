@@ -86,6 +86,14 @@ def test_readme_example_trains_with_both_pspo_scripts(user_dir):
         # the constraint ends episodes: both envs fail under a fresh policy within 640 steps
         assert int(metrics[-1]["cumulative_failures"]) > 0
         assert os.path.isfile(os.path.join(run_dir, "shield_rules.txt"))
+        # a user's run is evaluated from the user's directory like any other
+        r = run(user_dir, os.path.join(ROOT, script), "--evaluate", run_dir, "--eval-episodes", "2")
+        assert r.returncode == 0 and "2 episodes, greedy, shield off" in r.stdout, r.stderr
+    # Corridor draws no frames: --capture-video says so in one line
+    r = run(user_dir, os.path.join(ROOT, "pspo_discrete.py"), "--evaluate", only_run_dir(user_dir / "out_pspo_discrete.py"),
+            "--capture-video")
+    assert r.returncode == 2 and r.stderr.strip() == ("error: --capture-video: Corridor-v0 cannot render frames (its "
+                                                      "render_modes are []; recording needs 'rgb_array')")
 
 
 def test_user_constraint_decides_the_failures(user_dir, registry, monkeypatch):
