@@ -349,8 +349,13 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     key, actor_key, critic_key = jax.random.split(key, 3)
     dummy = jnp.zeros((1, obs_dim))
     make_tx = lambda lr: optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.adam(lr, eps=1e-5))
-    actor_state = TrainState.create(apply_fn=actor.apply, params=actor.init(actor_key, dummy), tx=make_tx(args.actor_lr))
-    critic_state = TrainState.create(apply_fn=critic.apply, params=critic.init(critic_key, dummy), tx=make_tx(args.critic_lr))
+
+    def init_states(actor_key, critic_key):
+        return (TrainState.create(apply_fn=actor.apply, params=actor.init(actor_key, dummy), tx=make_tx(args.actor_lr)),
+                TrainState.create(apply_fn=critic.apply, params=critic.init(critic_key, dummy), tx=make_tx(args.critic_lr)))
+
+    # Jitted: one compile, cached on disk, instead of ~60 op-by-op ones (~1 s of start-up); the same values.
+    actor_state, critic_state = jax.jit(init_states)(actor_key, critic_key)
     value_fn = lambda params, obs: critic.apply(params, obs)[..., 0]
 
     # -- Jitted functions ----------------------------------------------------------------------
