@@ -79,6 +79,10 @@ def test_readme_example_trains_with_both_pspo_scripts(user_dir):
         run_dir = only_run_dir(out)
         config = json.load(open(os.path.join(run_dir, "config.json")))
         assert config["gym_id"] == env_id.split(":")[1] and config["env_id"] == env_id
+        # the machine the numbers came from (README "Reproducibility"), read here independently
+        assert config["script"] == script[:-3] and config["cpus"] == len(os.sched_getaffinity(0))
+        models = {line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")}
+        assert config["cpu"] in models
         # the spec's defaults (not Table 1's) were applied
         assert (config["epsilon"], config["n_ss_update"]) == ((0.8, 20) if "Corridor" in env_id else (0.9, 20))
         metrics = rows(run_dir)
