@@ -1,38 +1,34 @@
-"""Speed of PSPO against its limits and its targets (issue 7), on the four paper environments.
+"""Speed of PSPO against its limits and its targets (issues 7 and 17), on the four paper environments.
 
 Run by hand, never part of the tests:
 
     .venv/bin/python benchmarks/speed.py                        # all four envs, 4 measured epochs
     .venv/bin/python benchmarks/speed.py --envs CartPole-v1 --quick  # a smoke test (1 measured epoch)
     .venv/bin/python benchmarks/speed.py --table2-runs          # + the fit share of whole runs made here
+    .venv/bin/python benchmarks/speed.py --table2-runs --vs-others  # + 100k CartPole steps against SB3 and SBX
     .venv/bin/python benchmarks/speed.py --run-dir runs/<a Table 2 run> --run-dir ...  # + fit share of those
 
 It prints a markdown report and writes it to --out (default benchmarks/SPEED.md):
 
-1. the limit: random actions (a seeded numpy rng over the action space) through the very vector
-   env and safety wrapper the scripts use (`make_vector_env`, the scripts' default num_envs), in
-   env steps per second, median of a few repeats;
-2. training speed: each script run as a subprocess for 1 warm-up + M measured epochs
-   (`--eval-every 0 --quiet --checkpoint-every 0`) in these variants, run back to back: PSPO
-   (defaults), shield only (`--no-aux`) and the PPO ablation BASE1 (`--no-shield --no-aux`); where
-   the Table 1 epsilon is 1.0 (CartPole-v1, LunarLanderContinuous-v2), which never blocks and so
-   skips the shield query, PSPO with `--epsilon 0.85` as well, and the PSPO run whose shield blocks
-   again with `--shield-memory 5000` (a smaller safe reservoir). From metrics.csv: medians over the
-   measured epochs of sps (compile excluded), collect and update seconds, and the compile seconds;
-3. shield query: the compiled JAX predictor against sklearn's predict_proba on the same forest
-   (an AdaptiveShield with the scripts' default trees and memory, fitted on random-action data
-   that fills the memory cap), at the batch the scripts query, answers compared;
-4. shield refit: seconds per fit at the memory cap and with smaller safe reservoirs
-   (--fit-memories), and the share of a whole run's wall time spent fitting: of runs it makes itself
-   (--table2-runs: PSPO with its defaults at the Table 2 budget on each env whose shield blocks) or of
-   existing ones (--run-dir);
-5. the paper's full CartPole experiment, the user's command `python pspo_discrete.py` (100 epochs x
-   4000 steps, evaluation and checkpoints as by default), process wall time from start to exit:
-   first with an empty JAX compilation cache, then again with the cache that run filled
-   (--no-full-run skips it);
+1. the limit: random actions (a seeded numpy rng) through the scripts' own vector env and safety wrapper
+   (`make_vector_env`, default num_envs), env steps per second, median of a few repeats;
+2. training speed: each script as a subprocess for 1 warm-up + M measured epochs, back to back: PSPO
+   (defaults), shield only (`--no-aux`), the PPO ablation BASE1 (`--no-shield --no-aux`); where the Table 1
+   epsilon is 1.0 (never blocks) PSPO with `--epsilon 0.85` too, and the PSPO run whose shield blocks with
+   `--shield-memory 5000`. Medians over the measured epochs of metrics.csv's sps (compile excluded), collect
+   and update seconds;
+3. shield query: the compiled JAX predictor against sklearn's predict_proba on the same forest (the
+   scripts' default shield, fitted on random-action data filling its memory), answers compared;
+4. shield refit: seconds per fit at the memory cap and with smaller safe reservoirs (--fit-memories), and
+   the share of a whole run's wall time spent fitting: of runs it makes (--table2-runs: PSPO's defaults at
+   the Table 2 budget where the shield blocks, and the README's LunarLanderContinuous command) or --run-dir;
+5. the paper's full CartPole experiment, `python pspo_discrete.py` (100 x 4000 steps as by default), process
+   wall time from start to exit, with an empty JAX compilation cache, then warm (--no-full-run skips it);
+6. process start to the first env step of the user commands (warm cache); --vs-others: 100k shielded CartPole
+   steps against SB3 and SBX default PPO (4 envs), in a virtual environment built from pinned versions;
 
-then checks the issue's targets (met / missed; for a missed one, where the measured time went). Timings on a shared machine are inflated: the
-header records the load average before and after.
+then checks the issues' targets (met / missed; for a missed one, where the measured time went). Timings on a
+shared machine are inflated: the header records the load average before and after.
 """
 
 from __future__ import annotations
@@ -81,6 +77,22 @@ COLLECT_TARGET_ENVS = ("LunarLander-v3", "LunarLanderContinuous-v3", "InvertedPe
 TARGET_FIT_SHARE = 0.10
 TARGET_QUERY_SPEEDUP = 20.0
 TARGET_FULL_CARTPOLE_S = 60.0
+TARGET_FIRST_STEP_S, TARGET_VS_OTHERS = 2.0, 4.0  # issue 17's (and the fit share and PSPO / PPO ratios above)
+USER_EPSILON = {"LunarLanderContinuous-v3": 0.85}  # the README's user command: its whole run's fit share too
+OURS_100K = ("pspo_discrete.py", "--epsilon", "0.6", "--epochs", "25", "--quiet")  # 100k CartPole steps, shield on
+FIRST_STEP_RUNS = (("pspo_discrete.py", "--epsilon", "0.6"),
+                   ("pspo_continuous.py", "--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85"))
+# What users pick instead, in a virtual environment of its own (never the project's): default PPO, 4 envs.
+OTHERS_PINS = ("torch==2.13.0+cpu", "stable-baselines3==2.9.2", "sbx-rl==0.28.0", "gymnasium==1.4.0", "numpy==2.4.6",
+               "jax==0.10.2", "jaxlib==0.10.2", "ml_dtypes==0.6.0")
+OTHERS_LEARN = ("import sys; from stable_baselines3.common.env_util import make_vec_env; "
+                "PPO = __import__(sys.argv[1]).PPO; "
+                "PPO('MlpPolicy', make_vec_env('CartPole-v1', n_envs=4, seed=1), seed=1).learn(100_000)")
+OTHERS = (("Stable-Baselines3 PPO", "stable_baselines3"), ("SBX PPO", "sbx"))
+# Process start to the first env step: the script runs until its vector env's first step, then exits.
+FIRST_STEP_PROBE = ("import os, sys; sys.argv = sys.argv[1:]; sys.path.insert(0, os.getcwd()); import shield.envs as E; "
+                    "E.SafeVectorEnv.step = lambda self, a: (print('FIRST STEP', flush=True), os._exit(0)); "
+                    "import runpy; runpy.run_path(sys.argv[0], run_name='__main__')")
 
 
 def log(msg: str) -> None:
@@ -393,17 +405,18 @@ def free_policy_bound(limit_sps, update_s, steps_per_epoch):
 
 def table2_runs(env_specs, timeout: float, keep_dir: str | None = None) -> list[dict]:
     """PSPO with its defaults (Table 2 budget, seed 1) to the end, one env at a time, on each env whose
-    Table 1 epsilon lets the shield block: the share of a whole run's wall time spent fitting, measured
-    on this machine with nothing else of the benchmark running beside it."""
+    Table 1 epsilon lets the shield block, and the README's user command (USER_EPSILON): the share of a
+    whole run's wall time spent fitting, measured with nothing else of the benchmark running beside it."""
     out = []
     for env, spec in env_specs:
-        if spec.epsilon >= 1.0:
+        extra = ("--epsilon", str(USER_EPSILON[spec.gym_id])) if spec.gym_id in USER_EPSILON else ()
+        if spec.epsilon >= 1.0 and not extra:
             continue  # the shield never blocks, the scripts never refit
         script = script_for(spec)
-        shown = shlex.join(["python", script, "--env-id", env, "--seed", "1", "--quiet"])
+        shown = shlex.join(["python", script, "--env-id", env, *extra, "--seed", "1", "--quiet"])
         log(f"{env}: whole Table 2 run for the fit share: {shown}")
         with run_dir_context(keep_dir, "table2") as out_dir:
-            cmd = [sys.executable, script, "--env-id", env, "--seed", "1", "--quiet", "--output-dir", out_dir]
+            cmd = [sys.executable, script, "--env-id", env, *extra, "--seed", "1", "--quiet", "--output-dir", out_dir]
             rc, err = run_training(cmd, timeout)
             if rc != 0:
                 out.append({"path": f"`{shown}`", "error": f"rc={rc}; {last_line(err)}"})
@@ -412,6 +425,62 @@ def table2_runs(env_specs, timeout: float, keep_dir: str | None = None) -> list[
                 share["path"], share["made_here"] = f"`{shown}` (this benchmark)", True
                 out.append(share)
     return out
+
+
+def first_step_seconds(cmd: tuple[str, ...], repeats: int, timeout: float) -> list[float]:
+    """Process start to the first env step of `python CMD` (one unmeasured start warms the compilation cache)."""
+    out = []
+    with tempfile.TemporaryDirectory(prefix="pspo_first_") as tmp:
+        for i in range(repeats + 1):
+            start = time.perf_counter()
+            proc = subprocess.Popen([sys.executable, "-c", FIRST_STEP_PROBE, *cmd, "--quiet", "--output-dir", tmp],
+                                    cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            try:
+                seen = any(line.startswith("FIRST STEP") for line in proc.stdout)
+                proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                seen = False
+            if i and seen:
+                out.append(time.perf_counter() - start)
+    return out
+
+
+def others_python(venv: str) -> str:
+    """The python of a virtual environment holding OTHERS_PINS, built by this benchmark at the first use."""
+    python, stamp = os.path.join(venv, "bin", "python"), os.path.join(venv, "pins.txt")
+    if not (os.path.isfile(stamp) and open(stamp).read() == " ".join(OTHERS_PINS)):
+        log(f"building {venv} with {' '.join(OTHERS_PINS)} (once)")
+        subprocess.run([sys.executable, "-m", "venv", "--clear", venv], check=True)
+        subprocess.run([python, "-m", "pip", "install", "-q", *OTHERS_PINS], check=True)
+        open(stamp, "w").write(" ".join(OTHERS_PINS))
+    return python
+
+
+def vs_others(venv: str, repeats: int, timeout: float) -> dict:
+    """Process wall seconds of 100k shielded CartPole steps (OURS_100K) and of SB3 / SBX default PPO on
+    100k CartPole steps, alternated `repeats` times on this machine, OMP_NUM_THREADS=1 for torch."""
+    try:
+        python = others_python(venv)
+    except (OSError, subprocess.CalledProcessError) as e:
+        return {"error": f"could not build {venv}: {e}"}
+    times, env = {"ours": [], **{name: [] for name, _ in OTHERS}}, {**os.environ, "OMP_NUM_THREADS": "1"}
+    parts = []  # of each of our runs: its refit and compile seconds, and its own clock (first to last epoch)
+    with tempfile.TemporaryDirectory(prefix="pspo_100k_") as tmp:
+        runs = [("ours", [sys.executable, *OURS_100K, "--output-dir", tmp])]
+        runs += [(name, [python, "-c", OTHERS_LEARN, module]) for name, module in OTHERS]
+        for _ in range(repeats):
+            for name, cmd in runs:
+                start = time.perf_counter()
+                proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env)
+                if proc.returncode != 0:
+                    return {"error": f"{name}: exit {proc.returncode}; {last_line(proc.stderr)}"}
+                times[name].append(time.perf_counter() - start)
+            with open(max(glob.glob(os.path.join(tmp, "*", "metrics.csv")), key=os.path.getmtime)) as f:
+                rows = list(csv.DictReader(f))
+            parts.append([sum(float(r[k] or 0) for r in rows) for k in ("shield_fit_seconds", "compile_seconds")]
+                         + [float(rows[-1]["wall_time"])])
+    return {"times": times, "pins": OTHERS_PINS, "parts": [median(p) for p in zip(*parts)]}
 
 
 def cpu_description() -> str:
@@ -602,7 +671,25 @@ def build_report(ctx: dict) -> str:
             add(f"| {f['label']} | {f['rc']} | {f['epochs']} | {f['process_s']:.1f} | "
                 f"{fmt(f['train_s'], '.1f')} | {f['compile_s']:.1f} | {f['failed']} / {f['episodes']} |")
         add("")
-    add("## Targets (issue 7)")
+    if ctx.get("first_step") or ctx.get("others"):
+        add("## 6. Start-up, and what users pick instead")
+        add("")
+        for cmd, ts in ctx.get("first_step", []):
+            add(f"- Process start to the first env step of `python {shlex.join(cmd)}`, warm compilation cache: "
+                f"median {fmt(median(ts), '.2f')} s ({', '.join(f'{t:.2f}' for t in ts)})")
+        o = ctx.get("others")
+        if o and "error" in o:
+            add(f"- SB3 / SBX: {o['error']}")
+        elif o:
+            t = o["times"]
+            add(f"- 100k CartPole-v1 steps, process wall seconds, alternated {len(t['ours'])} times: "
+                f"`python {shlex.join(OURS_100K)}` (the shield active) median {median(t['ours']):.1f} s "
+                f"({', '.join(f'{x:.1f}' for x in t['ours'])})" + "".join(
+                    f"; {name} with its default hyperparameters on `make_vec_env('CartPole-v1', n_envs=4)` "
+                    f"median {median(t[name]):.1f} s ({', '.join(f'{x:.1f}' for x in t[name])})" for name, _ in OTHERS))
+            add(f"  (their own virtual environment: {' '.join(o['pins'])}; OMP_NUM_THREADS=1)")
+        add("")
+    add("## Targets (issues 7 and 17)")
     add("")
     add('For a missed target, the last column says where the measured time went ("refits taken out" is the '
         "same run's sps with the fit seconds removed). What was done, and what is left for a decision because "
@@ -725,6 +812,18 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
         out.append((f"`python pspo_discrete.py` (CartPole, 100 x 4000) under {TARGET_FULL_CARTPOLE_S:.0f} s, {f['label']}",
                     f"{f['process_s']:.1f} s" + ("" if ok else f" (exit {f['rc']}, {f['epochs']} epochs)"),
                     ok and f["process_s"] < TARGET_FULL_CARTPOLE_S, ""))
+    for cmd, ts in ctx.get("first_step", []):
+        out.append((f"`python {shlex.join(cmd)}`: process start to the first env step <= {TARGET_FIRST_STEP_S:.0f} s "
+                    "(warm compilation cache)", f"{fmt(median(ts), '.2f')} s", None if not ts else
+                    median(ts) <= TARGET_FIRST_STEP_S, "imports (jax, flax) and the first jitted calls"))
+    o = ctx.get("others") or {}
+    for name, _ in OTHERS if "times" in o else ():
+        ours, theirs = median(o["times"]["ours"]), median(o["times"][name])
+        fit, comp, clock = o["parts"]
+        out.append((f"100k shielded CartPole steps >= {TARGET_VS_OTHERS:.0f}x faster than {name} (process wall)",
+                    f"{theirs:.1f} / {ours:.1f} s = {theirs / ours:.1f}x", theirs / ours >= TARGET_VS_OTHERS,
+                    f"of our {ours:.1f} s (medians): refits {fit:.1f} s, compiles {comp:.1f} s, imports and set-up "
+                    f"before the first epoch {ours - clock:.1f} s, the rest training"))
     for env, r in envs.items():
         for q in r["shield"]["queries"]:
             out.append((f"{env}: compiled query >= {TARGET_QUERY_SPEEDUP:.0f}x faster than predict_proba, {q['batch']}",
@@ -747,6 +846,9 @@ def main(argv=None) -> None:
                              "blocks (InvertedPendulum, LunarLander: ~5-10 minutes) and report its fit share")
     parser.add_argument("--no-full-run", action="store_true",
                         help="skip section 5 (the full CartPole run, twice: ~2 minutes)")
+    parser.add_argument("--vs-others", metavar="VENV", nargs="?", const=os.path.expanduser("~/.cache/pspo-jax/others"),
+                        help="also time 100k CartPole steps against SB3 and SBX PPO (section 6), in a virtual "
+                             "environment built at VENV once (~1 GB; default ~/.cache/pspo-jax/others); ~5 minutes")
     parser.add_argument("--quick", action="store_true", help="smoke test: 1 measured epoch, fewer repeats")
     parser.add_argument("--limit-steps", type=int, default=8000, help="env steps per timed random-action repeat")
     parser.add_argument("--limit-repeats", type=int, default=5, help="timed random-action repeats")
@@ -812,6 +914,12 @@ def main(argv=None) -> None:
         log("full CartPole run: python pspo_discrete.py (empty, then warm compilation cache)")
         ctx["full"] = full_cartpole(args.timeout)
         log("full CartPole run: " + ", ".join(f"{f['process_s']:.0f} s" for f in ctx["full"]))
+    repeats = 1 if args.quick else 3
+    log("process start to the first env step")
+    ctx["first_step"] = [(cmd, first_step_seconds(cmd, repeats, args.timeout)) for cmd in FIRST_STEP_RUNS]
+    if args.vs_others:
+        log("100k CartPole steps: ours, Stable-Baselines3, SBX")
+        ctx["others"] = vs_others(args.vs_others, repeats, args.timeout)
     ctx["load_after"] = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     ctx["total_s"] = time.perf_counter() - t_start
     report = build_report(ctx)
