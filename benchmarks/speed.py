@@ -540,7 +540,7 @@ def full_cartpole(timeout: float) -> list[dict]:
 def build_report(ctx: dict) -> str:
     L = []
     add = L.append
-    add("# PSPO-JAX speed (issue 7)")
+    add("# PSPO-JAX speed (issues 7 and 17)")
     add("")
     add(f"- date: {ctx['date']}")
     add(f"- command: `{ctx['command']}`")
