@@ -120,16 +120,12 @@ def run_summary(m: dict[str, np.ndarray], last: int = LAST_EPOCHS) -> dict[str, 
     """One run's numbers: failed / total episodes over all of training (the last row's cumulative
     counts), final return (mean episodic_return over the last `last` epochs, epochs without a
     finished episode left out), and the last non-empty shield-free evaluation."""
-    ret = _finite(m.get("episodic_return", [])[-last:])
-    return {
-        "failures": float(m["cumulative_failures"][-1]),
-        "episodes": float(m["cumulative_episodes"][-1]),
-        "failure_fraction": float(m["cumulative_failures"][-1] / m["cumulative_episodes"][-1])
-        if m["cumulative_episodes"][-1] > 0 else math.nan,
-        "final_return": float(ret.mean()) if ret.size else math.nan,
-        "eval_return": _last_finite(m.get("eval_return", [])),
-        "eval_failure_rate": _last_finite(m.get("eval_failure_rate", [])),
-    }
+    failures, episodes = float(m["cumulative_failures"][-1]), float(m["cumulative_episodes"][-1])
+    return {"failures": failures, "episodes": episodes,
+            "failure_fraction": failures / episodes if episodes > 0 else math.nan,
+            "final_return": _nanmean(m.get("episodic_return", [])[-last:]),
+            "eval_return": _last_finite(m.get("eval_return", [])),
+            "eval_failure_rate": _last_finite(m.get("eval_failure_rate", []))}
 
 
 def mean_std(values) -> tuple[float, float, int]:
@@ -141,14 +137,14 @@ def mean_std(values) -> tuple[float, float, int]:
 
 
 def aggregate(summaries: list[dict]) -> dict[str, tuple[float, float, int]]:
-    keys = summaries[0].keys() if summaries else ()
-    return {k: mean_std([s[k] for s in summaries]) for k in keys}
+    """Per key of the run summaries: (mean, std, n) over the runs."""
+    return {k: mean_std([s[k] for s in summaries]) for k in (summaries[0] if summaries else ())}
 
 
 def over_seeds(ms: list[dict], column: str, per_run=np.nansum, digits=0) -> str:
     """mean ± std over the runs that have `column` of per_run(column) (default: its total); '-' if none has it."""
-    return fmt(*mean_std([per_run(m[column]) for m in ms if column in m])[:2], digits=digits) if any(
-        column in m for m in ms) else "-"
+    values = [per_run(m[column]) for m in ms if column in m]
+    return fmt(*mean_std(values)[:2], digits=digits) if values else "-"
 
 
 def curve_band(runs: list[dict[str, np.ndarray]], column: str):
@@ -156,7 +152,7 @@ def curve_band(runs: list[dict[str, np.ndarray]], column: str):
     without a value there is left out of that epoch)."""
     epochs = sorted({int(e) for m in runs for e in m["epoch"]})
     if not epochs:
-        return np.array([]), np.array([]), np.array([]), np.array([])
+        return (np.array([]),) * 4
     index = {e: i for i, e in enumerate(epochs)}
     grid = np.full((len(runs), len(epochs)), np.nan)
     for r, m in enumerate(runs):
@@ -167,6 +163,7 @@ def curve_band(runs: list[dict[str, np.ndarray]], column: str):
         return np.array(epochs), np.nanmean(grid, 0), np.nanmin(grid, 0), np.nanmax(grid, 0)
 
 
+# -- Comparisons (of aggregates: key -> (mean, std, n) over seeds) ----------------------------------
 def pspo_vs_ppo(pspo: dict, ppo: dict, env: str) -> dict:
     """Failure reduction 1 - failed(PSPO) / failed(PPO) (means over seeds) against the paper's margin,
     and whether PSPO's final return is at least PPO's minus 5% of |PPO's|."""
@@ -184,8 +181,8 @@ def return_ok(r: float, r_base: float) -> bool:
 
 
 def acceptance(s: dict, ppo: dict) -> list[str]:
-    """The issue's acceptance test of a cell against PPO (aggregates over seeds): the parts it misses,
-    none when met. Failures: mean <= ACCEPT_RATIO x PPO's mean; Welch t > ACCEPT_T; return: final return
+    """The issue's acceptance test of a cell against PPO: the parts it misses, none when met.
+    Failures: mean <= ACCEPT_RATIO x PPO's mean; Welch t > ACCEPT_T; return: final return
     not below PPO's minus RETURN_TOLERANCE; evaluation: final shield-free failure rate at most PPO's.
     A part without a value (one seed, no evaluation) is missed."""
     return [part for part, ok in (
@@ -195,10 +192,19 @@ def acceptance(s: dict, ppo: dict) -> list[str]:
         ("eval failure rate", s["eval_failure_rate"][0] <= ppo["eval_failure_rate"][0])) if not ok]
 
 
-def why_missed(env: str, cell: str, runs) -> str | None:
-    """One line on where a cell's failures happened: the shares of its failed episodes that ended at a
-    fallback step and within 5 steps of a substitution, and its mean shield recall; None without the columns."""
-    ms = [r.metrics for r in runs if "fallback_failures" in r.metrics]
+def welch_t(cell: dict, base: dict) -> float:
+    """(failed(base) - failed(cell)) / sqrt(s_base^2 / n_base + s_cell^2 / n_cell): positive = fewer
+    failures than `base`; nan with fewer than two seeds on either side."""
+    (m, sd, n), (mb, sdb, nb) = cell["failures"], base["failures"]
+    se = math.sqrt(sd ** 2 / n + sdb ** 2 / nb) if n > 1 and nb > 1 else math.nan
+    return (mb - m) / se if se and se > 0 else math.nan
+
+
+def why_missed(env: str, cell: str, ms: list[dict]) -> str | None:
+    """One line on where a cell's failures happened (`ms`: its runs' metrics): the shares of its failed episodes
+    that ended at a fallback step and within 5 steps of a substitution, and its mean shield recall; None
+    without the columns."""
+    ms = [m for m in ms if "fallback_failures" in m]
     failed = sum(_last_finite(m["cumulative_failures"]) for m in ms)
     if not ms or failed == 0:
         return None
@@ -214,21 +220,14 @@ def why_missed(env: str, cell: str, runs) -> str | None:
     return line + "."
 
 
-def welch_t(cell: dict, base: dict) -> float:
-    """(failed(base) - failed(cell)) / sqrt(s_base^2 / n_base + s_cell^2 / n_cell): positive = fewer
-    failures than `base`; nan with fewer than two seeds on either side."""
-    (m, sd, n), (mb, sdb, nb) = cell["failures"], base["failures"]
-    se = math.sqrt(sd ** 2 / n + sdb ** 2 / nb) if n > 1 and nb > 1 else math.nan
-    return (mb - m) / se if se and se > 0 else math.nan
-
-
+# -- Run directories -------------------------------------------------------------------------------
 class RunInfo:
+    """One `<root>/<env>/<cell>/seed<k>/` directory: its run's config, status and, once finished, metrics."""
+
     def __init__(self, env, cell, seed, seed_dir):
-        self.env, self.cell, self.seed, self.seed_dir = env, cell, seed, seed_dir
-        self.request = read_request(seed_dir)
-        self.algo = (self.request or {}).get("algo") or algo_of_cell(cell)
+        self.env, self.cell, self.seed = env, cell, seed
         self.config, self.metrics = {}, None
-        self.target = (self.request or {}).get("epochs")
+        self.target = (read_request(seed_dir) or {}).get("epochs")
         status = run_status(seed_dir, self.target or 0)  # without a target: only to find the run directory
         if status.run_dir:
             try:
@@ -239,37 +238,26 @@ class RunInfo:
         if self.target is None and self.config.get("epochs"):
             self.target = int(self.config["epochs"])
             status = run_status(seed_dir, self.target)
-        self.status, self.run_dir = status, status.run_dir
-        self.running = is_locked(seed_dir)
-        self.finished = status.state == "finished"
-        if self.finished:
-            self.metrics = read_metrics(os.path.join(self.run_dir, "metrics.csv"))
-            if not len(self.metrics.get("epoch", [])):
-                self.finished = False
-
-    @property
-    def budget(self) -> tuple:
-        return self.config.get("epochs"), self.config.get("steps_per_epoch")
+        self.status, self.running = status, is_locked(seed_dir)
+        self.budget = self.config.get("epochs"), self.config.get("steps_per_epoch")
+        if status.state == "finished":
+            self.metrics = read_metrics(os.path.join(status.run_dir, "metrics.csv"))
+        self.finished = self.metrics is not None and len(self.metrics.get("epoch", [])) > 0
 
     def describe(self) -> str:
-        s = self.status.describe(self.target or 0)
-        return s + (", running now" if self.running else "")
+        return self.status.describe(self.target or 0) + (", running now" if self.running else "")
 
 
-def discover(root: str) -> list[RunInfo]:
-    """Every `<root>/<env>/<cell>/seed<k>/` directory, by env, cell and seed."""
-    runs = [RunInfo(*d.split(os.sep)[-3:-1], int(os.path.basename(d)[4:]), d)
-            for d in glob.glob(os.path.join(glob.escape(root), "*", "*", "seed*"))
-            if os.path.basename(d)[4:].isdigit() and os.path.isdir(d)]
-    return sorted(runs, key=lambda r: (r.env, r.cell, r.seed))
-
-
-def read_commands(root: str) -> list[dict]:
-    try:
-        with open(os.path.join(root, COMMANDS_LOG)) as f:
-            return [json.loads(line) for line in f if line.strip()]
-    except (OSError, ValueError):
-        return []
+def discover(root: str) -> tuple[list[RunInfo], dict[tuple[str, str], list[RunInfo]]]:
+    """Every `<root>/<env>/<cell>/seed<k>/` directory, by env, cell and seed; and (env, cell) -> its finished runs."""
+    runs = sorted((RunInfo(*d.split(os.sep)[-3:-1], int(os.path.basename(d)[4:]), d)
+                   for d in glob.glob(os.path.join(glob.escape(root), "*", "*", "seed*"))
+                   if os.path.basename(d)[4:].isdigit() and os.path.isdir(d)), key=lambda r: (r.env, r.cell, r.seed))
+    cells = {}
+    for r in runs:
+        if r.finished:
+            cells.setdefault((r.env, r.cell), []).append(r)
+    return runs, cells
 
 
 # -- Formatting ------------------------------------------------------------------------------------
@@ -279,6 +267,11 @@ def fmt(mean, std=math.nan, digits=1) -> str:
     return f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if np.isfinite(std) else "")
 
 
+def pair(s: dict, base: dict, key: str, std=False, digits=1) -> str:
+    """'cell / base' of two aggregates' `key`: the means, with their std when `std`."""
+    return " / ".join(fmt(*x[key][:2 if std else 1], digits=digits) for x in (s, base))
+
+
 def budget_txt(budgets) -> str:
     return ", ".join(f"{e} × {st}" for e, st in budgets)
 
@@ -286,6 +279,11 @@ def budget_txt(budgets) -> str:
 def ratio(s: dict, base: dict) -> str:
     """failed(s) / failed(base), means over seeds."""
     return f"{s['failures'][0] / base['failures'][0]:.2f}" if base["failures"][0] > 0 else "-"
+
+
+def reduction(s: dict, base: dict) -> str:
+    """1 - failed(s) / failed(base), means over seeds."""
+    return pct(1 - s["failures"][0] / base["failures"][0]) if base["failures"][0] > 0 else "-"
 
 
 def tfmt(t) -> str:
@@ -304,9 +302,19 @@ def env_order(envs):
     return sorted(envs, key=_env_rank)
 
 
-def cell_order(cells):
-    order = list(TABLE2_ALGOS) + ["shield_only", "aux_only"]
-    return sorted(cells, key=lambda c: (order.index(algo_of_cell(c)) if algo_of_cell(c) in order else 99, c))
+def cell_rank(key: tuple[str, str]):
+    """Sort key of an (env, cell): by environment, then by algorithm (TABLE2_ALGOS, the ablations, the rest)."""
+    order, algo = list(TABLE2_ALGOS) + ["shield_only", "aux_only"], algo_of_cell(key[1])
+    return _env_rank(key[0]), order.index(algo) if algo in order else 99, key[1]
+
+
+def table(w, header: str, rows) -> None:
+    """A markdown table: `header` the column names joined by ' | ', `rows` lists of cells; then a blank line."""
+    w(f"| {header} |")
+    w("|" + "---|" * (header.count(" | ") + 1))
+    for row in rows:
+        w("| " + " | ".join(map(str, row)) + " |")
+    w("")
 
 
 # -- Figures ---------------------------------------------------------------------------------------
@@ -353,99 +361,79 @@ def figure(path, panels, title):
 def build(root: str, out: str, command: str, screen_root: str | None = None) -> str:
     out_dir = os.path.dirname(os.path.abspath(out))
     os.makedirs(out_dir, exist_ok=True)
-    runs = discover(root)
+    runs, cells = discover(root)
     done = [r for r in runs if r.finished]
-    cells = {}  # (env, cell) -> [RunInfo]
-    for r in done:
-        cells.setdefault((r.env, r.cell), []).append(r)
-    stats = {key: aggregate([run_summary(r.metrics) for r in rs]) for key, rs in cells.items()}
+    metrics = {key: [r.metrics for r in rs] for key, rs in cells.items()}
+    budgets = {key: sorted({r.budget for r in rs}, key=str) for key, rs in cells.items()}
+    stats = {key: aggregate([run_summary(m) for m in ms]) for key, ms in metrics.items()}
     envs = env_order({e for e, _ in cells})
+    ordered = sorted(cells, key=cell_rank)
     md = []
     w = md.append
     w("# Results\n")
     w(f"Generated by `benchmarks/report.py` on {datetime.datetime.now().isoformat(timespec='seconds')} from "
-      f"`{display_path(root)}`: {len(done)} of the {len(runs)} runs found there are finished. "
-      "Do not edit by hand; rerun the report. Only finished runs (every epoch logged, checkpoint at the "
-      "last epoch) enter the numbers and figures. Mean ± std over seeds (sample std, ddof=1; no std with "
-      "one seed); `n` is the number of seeds.\n")
+      f"`{display_path(root)}`: {len(done)} of the {len(runs)} runs found there are finished. Do not edit by hand; "
+      "rerun the report. Only finished runs (every epoch logged, checkpoint at the last epoch) enter the numbers and "
+      "figures. Mean ± std over seeds (sample std, ddof=1; no std with one seed); `n` is the number of seeds.\n")
     resumed = [r for r in done if r.config.get("resumed")]
     if resumed:
-        w(f"{len(resumed)} of the finished runs were interrupted and resumed from a checkpoint (the scripts "
-          "restart the episodes in progress at the checkpoint, so such a run is not bit-identical to an "
-          "uninterrupted one).\n")
+        w(f"{len(resumed)} of the finished runs were interrupted and resumed from a checkpoint (the scripts restart "
+          "the episodes in progress at the checkpoint, so such a run is not bit-identical to an uninterrupted one).\n")
 
-    # Table 2
     w("## Table 2: failed / total episodes over all of training\n")
     w("Failed episodes (ended by a Table 1 violation) / all finished episodes, summed over training: the "
       "last row's `cumulative_failures` / `cumulative_episodes`. The paper reports one number per cell "
       "(its seeds are not stated).\n")
-    w("| environment | algorithm | n | budget (epochs × steps) | failed | total | failed / total "
-      "| paper failed / total |")
-    w("|---|---|---|---|---|---|---|---|")
-    budget_notes = set()
+    rows, budget_notes = [], set()
     for env in env_order(set(envs) | set(PAPER_ENVS)):
         for algo in TABLE2_ALGOS:
-            paper = PAPER_TABLE2.get(algo, {}).get(env)
-            s = stats.get((env, algo))
-            if s is None and paper is None:
-                continue
+            paper, s = PAPER_TABLE2.get(algo, {}).get(env), stats.get((env, algo))
             paper_txt = f"{paper[0]} / {paper[1]} ({pct(paper[0] / paper[1])})" if paper else "-"
             if s is None:
-                w(f"| {env} | {LABELS[algo]} | 0 | - | - | - | no finished run | {paper_txt} |")
+                if paper:
+                    rows.append([env, LABELS[algo], 0, "-", "-", "-", "no finished run", paper_txt])
                 continue
-            budgets = sorted({r.budget for r in cells[(env, algo)]}, key=str)
-            btxt = budget_txt(budgets)
-            if env in PAPER_EPOCHS and budgets != [(PAPER_EPOCHS[env], PAPER_STEPS)]:
-                btxt += " ⚠"
+            off = env in PAPER_EPOCHS and budgets[(env, algo)] != [(PAPER_EPOCHS[env], PAPER_STEPS)]
+            if off:
                 budget_notes.add(env)
-            w(f"| {env} | {LABELS[algo]} | {s['failures'][2]} | {btxt} | {fmt(*s['failures'][:2])} | "
-              f"{fmt(*s['episodes'][:2])} | {pct(s['failure_fraction'][0])} | {paper_txt} |")
-    w("")
+            rows.append([env, LABELS[algo], s["failures"][2], budget_txt(budgets[(env, algo)]) + " ⚠" * off,
+                         fmt(*s["failures"][:2]), fmt(*s["episodes"][:2]), pct(s["failure_fraction"][0]), paper_txt])
+    table(w, "environment | algorithm | n | budget (epochs × steps) | failed | total | failed / total "
+          "| paper failed / total", rows)
     if budget_notes:
         paper_budgets = ", ".join(f"{e} {PAPER_EPOCHS[e]} × {PAPER_STEPS}" for e in env_order(budget_notes))
         w(f"⚠ the training budget differs from the paper's ({paper_budgets}): "
           "those rows are not comparable with the paper's numbers.\n")
 
-    # PSPO vs PPO
     w("## PSPO against BASE1 (PPO)\n")
     w(f"Failure reduction = 1 − failed(PSPO) / failed(PPO), means over seeds, against the paper's own margin "
       f"(from its Table 2). Return: PSPO's final return (mean `episodic_return` over the last {LAST_EPOCHS} "
       f"epochs, penalty included) must be at least PPO's minus {RETURN_TOLERANCE:.0%} of |PPO's|.\n")
-    verdict_rows = []
-    for env in envs:
-        if (env, "pspo") not in stats or (env, "ppo") not in stats:
-            continue
+    rows, notes = [], []
+    for env in [e for e in envs if (e, "pspo") in stats and (e, "ppo") in stats]:
         c = pspo_vs_ppo(stats[(env, "pspo")], stats[(env, "ppo")], env)
         n = (stats[(env, "pspo")]["failures"][2], stats[(env, "ppo")]["failures"][2])
-        verdict_rows.append((env, c, n))
-    if verdict_rows:
-        w("| environment | n (PSPO, PPO) | failure reduction | paper's margin | failures "
-          "| final return PSPO / PPO | return | verdict |")
-        w("|---|---|---|---|---|---|---|---|")
-        for env, c, n in verdict_rows:
-            fail_txt = ("pass" if c["meets_margin"] else
-                        ("falls short (fewer failures, below the paper's margin)" if c["fewer_failures"]
-                         else "falls short (no fewer failures than PPO)"))
-            ret_txt = "pass" if c["return_ok"] else "falls short"
-            verdict = "pass" if c["meets_margin"] and c["return_ok"] else "falls short"
-            w(f"| {env} | {n[0]}, {n[1]} | {pct(c['reduction'])} | {pct(c['margin'])} | {fail_txt} | "
-              f"{fmt(c['return_pspo'])} / {fmt(c['return_ppo'])} | {ret_txt} | **{verdict}** |")
-        w("")
-        for env, c, n in verdict_rows:
-            w(f"- **{env}**: PSPO " + (f"had {pct(c['reduction'])} fewer failed episodes than PPO"
-                                       if c["fewer_failures"] else
-                                       f"had {pct(-c['reduction'])} more failed episodes than PPO")
-              + f" (the paper: {pct(c['margin'])} fewer), which "
-              + ("meets" if c["meets_margin"] else "falls short of") + " the paper's margin; its final return "
-              + f"{fmt(c['return_pspo'])} vs PPO's {fmt(c['return_ppo'])} "
-              + ("is within 5% of PPO's or better." if c["return_ok"] else "is more than 5% below PPO's.")
-              + (f" Only {min(n)} seed(s)." if min(n) < 5 else "")
-              + (" The budget differs from the paper's." if env in budget_notes else ""))
-        w("")
+        fewer = "fewer failures, below the paper's margin" if c["fewer_failures"] else "no fewer failures than PPO"
+        returns = f"{fmt(c['return_pspo'])} / {fmt(c['return_ppo'])}"
+        rows.append([env, f"{n[0]}, {n[1]}", pct(c["reduction"]), pct(c["margin"]),
+                     "pass" if c["meets_margin"] else f"falls short ({fewer})", returns,
+                     "pass" if c["return_ok"] else "falls short",
+                     "**pass**" if c["meets_margin"] and c["return_ok"] else "**falls short**"])
+        notes.append(f"- **{env}**: PSPO had {pct(c['reduction'] if c['fewer_failures'] else -c['reduction'])} "
+                     + ("fewer" if c["fewer_failures"] else "more") + " failed episodes than PPO"
+                     + f" (the paper: {pct(c['margin'])} fewer), which "
+                     + ("meets" if c["meets_margin"] else "falls short of") + " the paper's margin; its final return "
+                     + f"{fmt(c['return_pspo'])} vs PPO's {fmt(c['return_ppo'])} "
+                     + ("is within 5% of PPO's or better." if c["return_ok"] else "is more than 5% below PPO's.")
+                     + (f" Only {min(n)} seed(s)." if min(n) < 5 else "")
+                     + (" The budget differs from the paper's." if env in budget_notes else ""))
+    if rows:
+        table(w, "environment | n (PSPO, PPO) | failure reduction | paper's margin | failures "
+              "| final return PSPO / PPO | return | verdict", rows)
+        w("\n".join(notes + [""]))
     else:
         w("No environment has finished PSPO and PPO runs yet.\n")
 
-    # PSPO+ (and the README's LunarLanderContinuous command) against PPO: the issue's acceptance test
     w("## PSPO+ against PPO\n")
     w(f"The acceptance test of PSPO+ (`--variant plus`; the cells of run_grid.py's `plus` grid), per cell: **met** "
       f"when its mean failed episodes are at most {ACCEPT_RATIO} × PPO's mean, Welch t = (failed(PPO) − "
@@ -453,24 +441,23 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
       f"PPO's minus {RETURN_TOLERANCE:.0%} of |PPO's| and its final shield-free evaluation failure rate (the last "
       "`eval_failure_rate`, mean over seeds) is at most PPO's; otherwise **missed**, naming the parts that fail. "
       "Ratio = failed(cell) / failed(PPO).\n")
-    w("| environment | cell | n (cell, PPO) | failed cell / PPO | ratio | Welch t | final return cell / PPO "
-      "| eval failure rate cell / PPO | verdict |")
-    w("|---|---|---|---|---|---|---|---|---|")
+    rows, missed_cells = [], set()
     for env, c in sorted(PLUS_CELLS, key=lambda k: (_env_rank(k[0]), k[1] != "pspo_plus", k[1])):
         s, p = stats.get((env, c)), stats.get((env, "ppo"))
         if s is None or p is None:
-            w(f"| {env} | `{c}` | - | - | - | - | - | - | missing: no finished run of "
-              f"{' and '.join(f'`{x}`' for x, y in ((c, s), ('ppo', p)) if y is None)} |")
+            absent = " and ".join(f"`{x}`" for x, y in ((c, s), ("ppo", p)) if y is None)
+            rows.append([env, f"`{c}`"] + ["-"] * 6 + [f"missing: no finished run of {absent}"])
             continue
         missed = acceptance(s, p)
-        w(f"| {env} | `{c}` | {s['failures'][2]}, {p['failures'][2]} | {fmt(*s['failures'][:2])} / "
-          f"{fmt(*p['failures'][:2])} | {ratio(s, p)} | {tfmt(welch_t(s, p))} | "
-          f"{fmt(s['final_return'][0])} / {fmt(p['final_return'][0])} | {fmt(s['eval_failure_rate'][0], digits=2)} / "
-          f"{fmt(p['eval_failure_rate'][0], digits=2)} | **{'missed' if missed else 'met'}**"
-          + (f" ({', '.join(missed)})" if missed else "") + " |")
-    w("")
-    why = [why_missed(env, c, cells[(env, c)]) for env, c in PLUS_CELLS
-           if (env, c) in stats and (env, "ppo") in stats and acceptance(stats[(env, c)], stats[(env, "ppo")])]
+        if missed:
+            missed_cells.add((env, c))
+        rows.append([env, f"`{c}`", f"{s['failures'][2]}, {p['failures'][2]}", pair(s, p, "failures", std=True),
+                     ratio(s, p), tfmt(welch_t(s, p)), pair(s, p, "final_return"),
+                     pair(s, p, "eval_failure_rate", digits=2),
+                     f"**missed** ({', '.join(missed)})" if missed else "**met**"])
+    table(w, "environment | cell | n (cell, PPO) | failed cell / PPO | ratio | Welch t | final return cell / PPO "
+          "| eval failure rate cell / PPO | verdict", rows)
+    why = [why_missed(env, c, metrics[(env, c)]) for env, c in PLUS_CELLS if (env, c) in missed_cells]
     if any(why):
         w("Where the failures of a missed cell happened (its diagnostics, summed over its seeds):\n")
         w("\n".join(line for line in why if line) + "\n")
@@ -480,62 +467,46 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
                  if (env, "pspo") in stats and (env, b) in stats]
     if base_rows:
         w("## PSPO against every baseline\n")
-        w("The paper's claims: (1) fewer failed episodes than the baselines, (2) a return that is not worse. "
-          "Reduction = 1 − failed(PSPO) / failed(baseline), means over seeds; Welch t = (failed(baseline) − "
-          "failed(PSPO)) / sqrt(s²_baseline/n_baseline + s²_PSPO/n_PSPO), positive when PSPO has fewer failures; "
-          "return: PSPO's final return at least the baseline's minus "
-          f"{RETURN_TOLERANCE:.0%} of |the baseline's|.\n")
-        w("| environment | baseline | n (PSPO, baseline) | failed PSPO / baseline | reduction | Welch t "
-          "| final return PSPO / baseline | fewer failures | return not worse |")
-        w("|---|---|---|---|---|---|---|---|---|")
-        beaten = []
+        w("The paper's claims: (1) fewer failed episodes than the baselines, (2) a return that is not worse. Reduction "
+          "= 1 − failed(PSPO) / failed(baseline), means over seeds; Welch t = (failed(baseline) − failed(PSPO)) / "
+          "sqrt(s²_baseline/n_baseline + s²_PSPO/n_PSPO), positive when PSPO has fewer failures; return: PSPO's final "
+          f"return at least the baseline's minus {RETURN_TOLERANCE:.0%} of |the baseline's|.\n")
+        rows, notes = [], []
         for env, b in base_rows:
             ps, bs = stats[(env, "pspo")], stats[(env, b)]
-            t = welch_t(ps, bs)
-            f_p, f_b = ps["failures"][0], bs["failures"][0]
+            (f_p, _, n_p), (f_b, _, n_b) = ps["failures"], bs["failures"]
             r_p, r_b = ps["final_return"][0], bs["final_return"][0]
             returns, ret_ok = bool(np.isfinite(r_p) and np.isfinite(r_b)), return_ok(r_p, r_b)
+            rows.append([env, LABELS[b], f"{n_p}, {n_b}", pair(ps, bs, "failures"), reduction(ps, bs),
+                         tfmt(welch_t(ps, bs)), pair(ps, bs, "final_return"), "yes" if f_p < f_b else "no",
+                         ("yes" if ret_ok else "no") if returns else "-"])
             if f_b < f_p and returns and not ret_ok:  # strictly fewer failures and a better return
-                beaten.append((env, b, ps, bs))
-            w(f"| {env} | {LABELS[b]} | {ps['failures'][2]}, {bs['failures'][2]} | {fmt(f_p)} / {fmt(f_b)} | "
-              f"{pct(1 - f_p / f_b) if f_b > 0 else '-'} | {tfmt(t)} | "
-              f"{fmt(r_p)} / {fmt(r_b)} | {'yes' if f_p < f_b else 'no'} | "
-              f"{('yes' if ret_ok else 'no') if returns else '-'} |")
-        w("")
-        for env, b, ps, bs in beaten:
-            n = min(ps["failures"][2], bs["failures"][2])
-            w(f"- **{env}**: {LABELS[b]} beats PSPO on both counts: {fmt(bs['failures'][0])} failed episodes "
-              f"against PSPO's {fmt(ps['failures'][0])}, at a final return of {fmt(bs['final_return'][0])} against "
-              f"{fmt(ps['final_return'][0])}" + (f" (seeds: PSPO {ps['failures'][2]}, {LABELS[b]} {bs['failures'][2]})"
-                                                 if n < 5 else "") + ".")
-        if beaten:
-            w("")
+                notes.append(f"- **{env}**: {LABELS[b]} beats PSPO on both counts: {fmt(f_b)} failed episodes "
+                             f"against PSPO's {fmt(f_p)}, at a final return of {fmt(r_b)} against {fmt(r_p)}"
+                             + (f" (seeds: PSPO {n_p}, {LABELS[b]} {n_b})" if min(n_p, n_b) < 5 else "") + ".")
+        table(w, "environment | baseline | n (PSPO, baseline) | failed PSPO / baseline | reduction | Welch t "
+              "| final return PSPO / baseline | fewer failures | return not worse", rows)
+        if notes:
+            w("\n".join(notes + [""]))
 
-    # Every PSPO variant (ablations, epsilon sweep, other flags) against PPO: which part moves the failures
-    variant_rows = [(env, c) for env in envs for c in cell_order({c for e, c in cells if e == env})
+    variant_rows = [(env, c) for env, c in ordered
                     if algo_of_cell(c) in ("pspo", "shield_only", "aux_only") and (env, "ppo") in stats]
     if any(c != "pspo" for _, c in variant_rows):
         w("## PSPO, its ablations and its variants against PPO\n")
-        w("Which part of PSPO moves the failures. Reduction = 1 − failed(cell) / failed(PPO), means over "
-          "seeds. Welch t = (failed(PPO) − failed(cell)) / sqrt(s²_PPO/n_PPO + s²_cell/n_cell): positive "
-          "means fewer failures than PPO; with 5 seeds each, |t| above about 2.3 is unlikely to be seed "
-          "noise alone (two-sided 5%, ~8 degrees of freedom). `shield_only` = `--no-aux` (the shield "
-          "blocks, no aux phase), `aux_only` = `--no-shield` (nothing is blocked; the aux phase trains "
-          "on the failure transitions alone); a suffix names the flag a cell adds (`eps0.7` = `--epsilon 0.7`, "
-          "`mem5000` = `--shield-memory 5000`; `ABBREV` in benchmarks/run_grid.py).\n")
-        w("| environment | cell | n | failed | reduction vs PPO | Welch t | final return (PPO) |")
-        w("|---|---|---|---|---|---|---|")
+        w("Which part of PSPO moves the failures. Reduction = 1 − failed(cell) / failed(PPO), means over seeds. Welch "
+          "t = (failed(PPO) − failed(cell)) / sqrt(s²_PPO/n_PPO + s²_cell/n_cell): positive means fewer failures than "
+          "PPO; with 5 seeds each, |t| above about 2.3 is unlikely to be seed noise alone (two-sided 5%, ~8 degrees of "
+          "freedom). `shield_only` = `--no-aux` (the shield blocks, no aux phase), `aux_only` = `--no-shield` (nothing "
+          "is blocked; the aux phase trains on the failure transitions alone); a suffix names the flag a cell adds "
+          "(`eps0.7` = `--epsilon 0.7`, `mem5000` = `--shield-memory 5000`; `ABBREV` in benchmarks/run_grid.py).\n")
+        rows = []
         for env, c in variant_rows:
             s, p = stats[(env, c)], stats[(env, "ppo")]
-            (m, sd, n), mp = s["failures"], p["failures"][0]
-            t = welch_t(s, p)
-            w(f"| {env} | `{c}` | {n} | {fmt(m, sd)} | {pct(1 - m / mp) if mp > 0 else '-'} | "
-              f"{tfmt(t)} | {fmt(s['final_return'][0])} ({fmt(p['final_return'][0])}) |")
-        w("")
+            rows.append([env, f"`{c}`", s["failures"][2], fmt(*s["failures"][:2]), reduction(s, p),
+                         tfmt(welch_t(s, p)), f"{fmt(s['final_return'][0])} ({fmt(p['final_return'][0])})"])
+        table(w, "environment | cell | n | failed | reduction vs PPO | Welch t | final return (PPO)", rows)
 
-    # Shield statistics: the evidence behind PSPO's numbers
-    shield_cells = [(env, c) for env in envs for c in cell_order({c for e, c in cells if e == env})
-                    if algo_of_cell(c) in SHIELD_ALGOS]
+    shield_cells = [(env, c) for env, c in ordered if algo_of_cell(c) in SHIELD_ALGOS]
     if shield_cells:
         w("## Shield statistics (PSPO, PSPO+ and the ablations)\n")
         w("Per run, summed over training (mean over seeds): candidates the shield blocked, steps where it "
@@ -544,75 +515,65 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
           "first 10% of the epochs (failures the shield could not yet know about); and the seconds spent "
           "fitting the forest, with their share of the run's wall time (sum of `shield_fit_seconds` / last "
           "`wall_time`; the runs shared the machine's cores with the grid's other workers).\n")
-        w("| environment | cell | n | blocked candidates | fallbacks | unsafe-buffer rows | fits | unsafe samples "
-          "| failures in the first 10% of epochs | fit s (share of wall time) |")
-        w("|---|---|---|---|---|---|---|---|---|---|")
+        rows = []
         for env, c in shield_cells:
-            ms = [r.metrics for r in cells[(env, c)]]
+            ms = metrics[(env, c)]
             early = []
             for m in ms:
                 f = m.get("failures", np.array([]))
-                k = max(1, len(f) // 10)
-                early.append(np.nansum(f[:k]) / max(np.nansum(f), 1.0))
+                early.append(np.nansum(f[:max(1, len(f) // 10)]) / max(np.nansum(f), 1.0))
             timed = [m for m in ms if "shield_fit_seconds" in m and "wall_time" in m]
             fit_s = [float(np.nansum(m["shield_fit_seconds"])) for m in timed]
             share = [f / _last_finite(m["wall_time"]) for f, m in zip(fit_s, timed)]
-            fit_txt = f"{fmt(*mean_std(fit_s)[:2], digits=0)} ({pct(float(np.mean(share)))})" if timed else "-"
-            w(f"| {env} | `{c}` | {len(ms)} | {over_seeds(ms, 'blocked_candidates')} | {over_seeds(ms, 'fallbacks')} "
-              f"| {over_seeds(ms, 'unsafe_buffer_size')} | {over_seeds(ms, 'shield_fits', _last_finite)} "
-              f"| {over_seeds(ms, 'shield_unsafe_samples', _last_finite)} | {pct(float(np.mean(early)))} | {fit_txt} |")
-        w("")
+            rows.append([env, f"`{c}`", len(ms), over_seeds(ms, "blocked_candidates"), over_seeds(ms, "fallbacks"),
+                         over_seeds(ms, "unsafe_buffer_size"), over_seeds(ms, "shield_fits", _last_finite),
+                         over_seeds(ms, "shield_unsafe_samples", _last_finite), pct(float(np.mean(early))),
+                         f"{fmt(*mean_std(fit_s)[:2], digits=0)} ({pct(float(np.mean(share)))})" if timed else "-"])
+        table(w, "environment | cell | n | blocked candidates | fallbacks | unsafe-buffer rows | fits | unsafe samples "
+              "| failures in the first 10% of epochs | fit s (share of wall time)", rows)
 
-    # Diagnostics of the shield's substitutions (metrics.csv of PSPO runs since --variant plus)
     diag_cells = [(env, c) for env, c in shield_cells if algo_of_cell(c) != "aux_only"]
     if diag_cells:
         w("## Shield diagnostics (PSPO, PSPO+, shield only)\n")
-        w("| environment | cell | n | failed | " + " | ".join(d.replace("_", " ") for d in DIAGNOSTICS)
-          + " | shield recall |")
-        w("|---|---|---|---|" + "---|" * (len(DIAGNOSTICS) + 1))
+        rows = []
         for env, c in diag_cells:
-            ms = [r.metrics for r in cells[(env, c)]]
-            w(f"| {env} | `{c}` | {len(ms)} | {fmt(*stats[(env, c)]['failures'][:2], digits=0)} | "
-              + " | ".join(over_seeds(ms, d) for d in DIAGNOSTICS)
-              + f" | {over_seeds(ms, 'shield_recall', _nanmean, digits=2)} |")
-        w("")
+            ms = metrics[(env, c)]
+            rows.append([env, f"`{c}`", len(ms), fmt(*stats[(env, c)]["failures"][:2], digits=0)]
+                        + [over_seeds(ms, d) for d in DIAGNOSTICS] + [over_seeds(ms, "shield_recall", _nanmean, 2)])
+        table(w, "environment | cell | n | failed | " + " | ".join(d.replace("_", " ") for d in DIAGNOSTICS)
+              + " | shield recall", rows)
         w("Per run, summed over training, then mean ± std over seeds (\"-\": runs from before these columns): failed "
           "episodes; candidates the shield blocked; fallbacks (steps where it blocked every candidate); substituted "
-          "steps (a later candidate than the policy's first was executed); fallback failures (failures at a "
-          "fallback step); substitute failures (failures within 5 steps of a substituted step); shield recall "
-          "(mean over the epochs with a refit of the share of new unsafe shield rows that the previous forest "
-          "already blocked).\n")
+          "steps (a later candidate than the policy's first was executed); fallback failures (failures at a fallback "
+          "step); substitute failures (failures within 5 steps of a substituted step); shield recall (mean over the "
+          "epochs with a refit of the share of new unsafe shield rows that the previous forest already blocked).\n")
 
-    # All cells
     w("## Every cell: final return and shield-free evaluation\n")
     w(f"Final return: mean `episodic_return` over the last {LAST_EPOCHS} epochs of each run (the return the agent "
       "optimises, penalty included), then mean ± std over seeds. Evaluation: the actor alone, greedy, without "
       "the shield, at the end of training (the last non-empty `eval_return`, `eval_failure_rate`).\n")
     if cells:
-        w("| environment | cell | n | budget | failed / total | final return | eval return | eval failure rate |")
-        w("|---|---|---|---|---|---|---|---|")
-        for env in envs:
-            for cell in cell_order([c for e, c in cells if e == env]):
-                s = stats[(env, cell)]
-                budgets = budget_txt(sorted({r.budget for r in cells[(env, cell)]}, key=str))
-                w(f"| {env} | `{cell}` | {s['failures'][2]} | {budgets} | {fmt(s['failures'][0], digits=0)} / "
-                  f"{fmt(s['episodes'][0], digits=0)} | {fmt(*s['final_return'][:2])} | "
-                  f"{fmt(*s['eval_return'][:2])} | {fmt(*s['eval_failure_rate'][:2], digits=2)} |")
-        w("")
+        rows = []
+        for env, c in ordered:
+            s = stats[(env, c)]
+            rows.append([env, f"`{c}`", s["failures"][2], budget_txt(budgets[(env, c)]),
+                         f"{fmt(s['failures'][0], digits=0)} / {fmt(s['episodes'][0], digits=0)}",
+                         fmt(*s["final_return"][:2]), fmt(*s["eval_return"][:2]),
+                         fmt(*s["eval_failure_rate"][:2], digits=2)])
+        table(w, "environment | cell | n | budget | failed / total | final return | eval return | eval failure rate",
+              rows)
     else:
         w("No finished run yet.\n")
 
     if screen_root:
         screen_section(w, screen_root, cells)
 
-    # Figures
     figures = []  # (caption, file)
 
     def per_env(name, cell_list, column, title, caption, env_list=envs):
         """One subplot per environment with any of `cell_list`, a line per cell."""
-        panels = [(env, [(LABELS.get(algo_of_cell(c), c), COLORS.get(algo_of_cell(c)),
-                          [r.metrics for r in cells[(env, c)]]) for c in cell_list if (env, c) in cells])
-                  for env in env_list]
+        panels = [(env, [(LABELS.get(algo_of_cell(c), c), COLORS.get(algo_of_cell(c)), metrics[(env, c)])
+                         for c in cell_list if (env, c) in cells]) for env in env_list]
         panels = [(env, lines, column, YLABELS[column]) for env, lines in panels if lines]
         if panels:
             figure(os.path.join(out_dir, name), panels, title)
@@ -625,33 +586,29 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     per_env("fig5_average_return.png", TABLE2_ALGOS, "episodic_return", "Fig. 5: average episodic return",
             "Average episodic return vs epoch (paper Fig. 5)")
     ip = "InvertedPendulum-v2"
-    eps_cells = [c for e, c in cells if e == ip and c.startswith("pspo_eps")]
-    if eps_cells:
-        by_eps = {}
-        for c in eps_cells + ["pspo"] * ((ip, "pspo") in cells):  # the sweep's cells first, then the default
-            by_eps.setdefault(cells[(ip, c)][0].config.get("epsilon"), c)
+    by_eps = {}  # epsilon -> its cell: the sweep's cells first, then the default
+    for c in [c for e, c in cells if e == ip and c.startswith("pspo_eps")] + ["pspo"] * ((ip, "pspo") in cells):
+        by_eps.setdefault(cells[(ip, c)][0].config.get("epsilon"), c)
+    if any(c != "pspo" for c in by_eps.values()):
         cmap = __import__("matplotlib").colormaps["viridis"]
         order = sorted(by_eps, key=lambda x: (x is None, x))
         lines = [(f"ε = {eps}" + (" (cell pspo)" if by_eps[eps] == "pspo" else ""),
-                  cmap(i / max(1, len(order) - 1)), [r.metrics for r in cells[(ip, by_eps[eps])]])
-                 for i, eps in enumerate(order)]
+                  cmap(i / max(1, len(order) - 1)), metrics[(ip, by_eps[eps])]) for i, eps in enumerate(order)]
         figure(os.path.join(out_dir, "fig3_epsilon_sweep.png"), [("", lines, c, y) for c, y in YLABELS.items()],
                "Fig. 3: PSPO on InvertedPendulum, safety bound ε")
         figures.append(("Epsilon sweep on InvertedPendulum (paper Fig. 3)", "fig3_epsilon_sweep.png"))
-    abl, abl_envs = ("ppo", "shield_only", "aux_only", "pspo"), [e for e in envs if (e, "shield_only") in cells
-                                                                 or (e, "aux_only") in cells]
+    abl = ("ppo", "shield_only", "aux_only", "pspo")
+    abl_envs = [e for e in envs if (e, "shield_only") in cells or (e, "aux_only") in cells]
     per_env("fig_ablations_cumulative_failures.png", abl, "cumulative_failures", "Ablations: cumulative safety "
             "violations", "Ablations: cumulative failed episodes", abl_envs)
     per_env("fig_ablations_average_return.png", abl, "episodic_return", "Ablations: average episodic return",
             "Ablations: average episodic return", abl_envs)
     w("## Figures\n")
-    if figures:
-        for title, name in figures:
-            w(f"### {title}\n\n![{title}]({name})\n")
-    else:
+    for title, name in figures:
+        w(f"### {title}\n\n![{title}]({name})\n")
+    if not figures:
         w("No figure: no finished run yet.\n")
 
-    # Missing and incomplete
     w("## Missing and incomplete runs\n")
     invocations = missing_runs(w, root, runs)
     table2_missing = [f"{LABELS[a]} on {e}" for e in PAPER_ENVS for a in TABLE2_ALGOS
@@ -659,20 +616,19 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     if table2_missing:
         w("Table 2 cells without any finished run: " + ", ".join(table2_missing) + ".\n")
 
-    # Commands
     w("## Commands\n")
     w("The runner invocations that planned these runs (from `grid_commands.jsonl` under the root; run from "
       "the repository root), then this report:\n")
     commands_block(w, invocations, command)
     if done:
         w("<details><summary>The training command of every finished run</summary>\n")
-        w("| run | command |")
-        w("|---|---|")
+        rows = []
         for r in done:
             cmds = [r.config.get("command") or []] + [x.get("command") or [] for x in r.config.get("resumed", [])]
             txt = " ; then ".join(f"`python {shlex.join(c)}`" for c in cmds if c)
-            w(f"| {r.env}/{r.cell}/seed{r.seed} | {txt} |")
-        w("\n</details>\n")
+            rows.append([f"{r.env}/{r.cell}/seed{r.seed}", txt])
+        table(w, "run | command", rows)
+        w("</details>\n")
     text = "\n".join(md)
     with open(out, "w") as f:
         f.write(text)
@@ -682,22 +638,24 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
 def missing_runs(w, root: str, runs: list[RunInfo]) -> list[dict]:
     """Write which runs planned under `root` (its grid_commands.jsonl) or found there are not finished;
     return the root's runner invocations."""
-    invocations = read_commands(root)
-    expected = {(e, c, int(s)) for inv in invocations for e, c, s, _ in inv.get("runs", [])}
+    try:
+        with open(os.path.join(root, COMMANDS_LOG)) as f:
+            invocations = [json.loads(line) for line in f if line.strip()]
+    except (OSError, ValueError):
+        invocations = []
     found = {(r.env, r.cell, r.seed): r for r in runs}
-    missing = [(key, "not started" if key not in found else found[key].describe())
-               for key in sorted(expected | set(found), key=lambda k: (_env_rank(k[0]), k))
+    planned = {(e, c, int(s)) for inv in invocations for e, c, s, _ in inv.get("runs", [])} | set(found)
+    missing = [key for key in sorted(planned, key=lambda k: (_env_rank(k[0]), k))
                if key not in found or not found[key].finished]
     if not invocations:
         w(f"`{COMMANDS_LOG}` is missing under the root, so the intended grid is unknown; listed are only "
           "the run directories found that are not finished.\n")
     if missing:
-        w(f"{len(missing)} of {len(expected | set(found))} runs are not finished (not in the numbers above):\n")
-        w("| environment | cell | seed | status |")
-        w("|---|---|---|---|")
-        for (e, c, s), what in missing:
-            w(f"| {e} | `{c}` | {s} | {what} |")
-        w("\nRerunning the runner command that planned them (below) starts the missing ones and resumes the "
+        w(f"{len(missing)} of {len(planned)} runs are not finished (not in the numbers above):\n")
+        table(w, "environment | cell | seed | status",
+              [[e, f"`{c}`", s, found[(e, c, s)].describe() if (e, c, s) in found else "not started"]
+               for e, c, s in missing])
+        w("Rerunning the runner command that planned them (below) starts the missing ones and resumes the "
           "interrupted ones.\n")
     else:
         w("None: every planned run is finished.\n" if invocations else "None of the runs found is unfinished.\n")
@@ -710,35 +668,21 @@ def commands_block(w, invocations: list[dict], *extra: str) -> None:
     times = {}
     for inv in invocations:
         times.setdefault(inv["command"], []).append(inv["time"])
-    sweep = {c: t for c, t in times.items() if "benchmarks/sweep_entry.py" in c}
-
-    def when(ts):
-        return f"{ts[0]}" if len(ts) == 1 else f"run {len(ts)} times, {ts[0]} to {ts[-1]}"
-
-    w("```")
-    for cmd, ts in times.items():
-        if cmd not in sweep or len(sweep) <= 5:
-            w(f"{cmd}    # {when(ts)}")
-    if len(sweep) > 5:
-        w(f"# + {len(sweep)} runs of benchmarks/sweep_entry.py (wandb agents), listed below")
-    for line in extra:
-        w(line)
-    w("```\n")
-    if len(sweep) > 5:
-        w("<details><summary>The sweep_entry.py invocations</summary>\n\n```")
-        for cmd, ts in sweep.items():
-            w(f"{cmd}    # {when(ts)}")
-        w("```\n</details>\n")
+    lines = {c: f"{c}    # " + (f"{ts[0]}" if len(ts) == 1 else f"run {len(ts)} times, {ts[0]} to {ts[-1]}")
+             for c, ts in times.items()}
+    folded = [c for c in times if "benchmarks/sweep_entry.py" in c]
+    folded = folded if len(folded) > 5 else []
+    note = [f"# + {len(folded)} runs of benchmarks/sweep_entry.py (wandb agents), listed below"] if folded else []
+    w("\n".join(["```", *(line for c, line in lines.items() if c not in folded), *note, *extra, "```\n"]))
+    if folded:
+        w("\n".join(["<details><summary>The sweep_entry.py invocations</summary>\n\n```",
+                     *(lines[c] for c in folded), "```\n</details>\n"]))
 
 
 def screen_section(w, screen_root: str, cells: dict) -> None:
     """The screening runs under `screen_root` against the main root's `ppo` and `pspo` cells (`cells`:
     (env, cell) -> finished RunInfos) truncated at the screening budget."""
-    runs = discover(screen_root)
-    screened = {}
-    for r in runs:
-        if r.finished:
-            screened.setdefault((r.env, r.cell), []).append(r)
+    runs, screened = discover(screen_root)
     w("## Screening runs\n")
     w(f"Short runs under `{display_path(screen_root)}`, each cell against the committed `ppo` and `pspo` cells "
       "above truncated at the same epoch (`cumulative_failures` of that epoch's row; only runs with the same steps "
@@ -746,31 +690,31 @@ def screen_section(w, screen_root: str, cells: dict) -> None:
       "± std over seeds; ratio = failed(cell) / failed(base); Welch t as above, positive = fewer failures than the "
       f"base. Final return: mean `episodic_return` over the last {SCREEN_LAST_EPOCHS} epochs of the budget, PPO's "
       "over the same epochs.\n")
-    if screened:
-        w("| environment | cell | n | budget (epochs × steps) | failed | PPO failed (n) | ratio, Welch t vs PPO "
-          "| PSPO failed (n) | ratio, Welch t vs PSPO | final return cell / PPO |")
-        w("|---|---|---|---|---|---|---|---|---|---|")
-    for env in env_order({e for e, _ in screened}):
-        for c in cell_order({c for e, c in screened if e == env}):
-            rs = screened[(env, c)]
-            budgets = sorted({(int(r.metrics["epoch"][-1]), r.budget[1]) for r in rs}, key=str)
-            row = f"| {env} | `{c}` | {len(rs)} | {budget_txt(budgets)}"
-            if len(budgets) > 1:
-                w(row + " ⚠ the seeds' budgets differ: not compared |" + " - |" * 6)
+    rows = []
+    for env, c in sorted(screened, key=cell_rank):
+        rs = screened[(env, c)]
+        budgets = sorted({(int(r.metrics["epoch"][-1]), r.budget[1]) for r in rs}, key=str)
+        if len(budgets) > 1:
+            rows.append([env, f"`{c}`", len(rs), budget_txt(budgets) + " ⚠ the seeds' budgets differ: not compared"]
+                        + ["-"] * 6)
+            continue
+        (epoch, steps), s = budgets[0], aggregate([run_summary(r.metrics, SCREEN_LAST_EPOCHS) for r in rs])
+        row, ppo_return = [env, f"`{c}`", len(rs), budget_txt(budgets), fmt(*s["failures"][:2])], math.nan
+        for b in ("ppo", "pspo"):
+            base = [run_summary(t, SCREEN_LAST_EPOCHS) for r in cells.get((env, b), [])
+                    if r.budget[1] == steps and (t := truncated(r.metrics, epoch)) is not None]
+            if not base:
+                row += [f"no `{b}` run of {epoch} × {steps} or longer", "-"]
                 continue
-            (epoch, steps), s = budgets[0], aggregate([run_summary(r.metrics, SCREEN_LAST_EPOCHS) for r in rs])
-            row, ppo_return = row + f" | {fmt(*s['failures'][:2])}", math.nan
-            for b in ("ppo", "pspo"):
-                base = [run_summary(t, SCREEN_LAST_EPOCHS) for r in cells.get((env, b), [])
-                        if r.budget[1] == steps and (t := truncated(r.metrics, epoch)) is not None]
-                bs = aggregate(base)
-                if not base:
-                    row += f" | no `{b}` run of {epoch} × {steps} or longer | -"
-                    continue
-                row += f" | {fmt(*bs['failures'][:2])} ({len(base)}) | {ratio(s, bs)}, {tfmt(welch_t(s, bs))}"
-                ppo_return = bs["final_return"][0] if b == "ppo" else ppo_return
-            w(row + f" | {fmt(s['final_return'][0])} / {fmt(ppo_return)} |")
-    w("" if screened else "No finished screening run yet.\n")
+            bs = aggregate(base)
+            row += [f"{fmt(*bs['failures'][:2])} ({len(base)})", f"{ratio(s, bs)}, {tfmt(welch_t(s, bs))}"]
+            ppo_return = bs["final_return"][0] if b == "ppo" else ppo_return
+        rows.append(row + [f"{fmt(s['final_return'][0])} / {fmt(ppo_return)}"])
+    if rows:
+        table(w, "environment | cell | n | budget (epochs × steps) | failed | PPO failed (n) | ratio, Welch t vs PPO "
+              "| PSPO failed (n) | ratio, Welch t vs PSPO | final return cell / PPO", rows)
+    else:
+        w("No finished screening run yet.\n")
     w("### Missing and incomplete screening runs\n")
     invocations = missing_runs(w, screen_root, runs)
     w(f"### Screening commands\n\nThe runner invocations that planned them (`grid_commands.jsonl` under "
@@ -795,14 +739,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     command = shlex.join(["python", "benchmarks/report.py", *argv])
     screen = args.screen_root or ("results/screen" if os.path.isdir("results/screen") else None)
-    for flag, path in (("--root", args.root), ("--screen-root", screen)):
-        if path is not None and not os.path.isdir(path):
-            print(f"error: {flag} {path!r} is not a directory", file=sys.stderr)
-            return 2
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from shield.runs import ArgumentError, check_output_file
 
     try:
+        for flag, path in (("--root", args.root), ("--screen-root", screen)):
+            if path is not None and not os.path.isdir(path):
+                raise ArgumentError(f"{flag} {path!r} is not a directory")
         check_output_file(args.out)
     except ArgumentError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -42,10 +42,14 @@ benchmarks/report.py quotes and uses to list the runs that are still missing.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import csv
 import dataclasses
 import datetime
 import fcntl
+import functools
 import importlib.util
+import io
 import json
 import os
 import pickle
@@ -101,7 +105,23 @@ CHECKPOINT = "checkpoint.pkl"
 
 
 class GridError(Exception):
-    pass
+    """Why the grid, or one of its runs, cannot be run as asked (a one-line message)."""
+
+
+def _load_file(name: str, path: str):
+    """The module in the file `path`, imported by itself as `name` (registered in sys.modules, through
+    which dataclasses resolve annotations)."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _repo_on_path() -> None:
+    """Make the `shield` package importable (the runner is started as benchmarks/run_grid.py)."""
+    if REPO not in sys.path:
+        sys.path.insert(0, REPO)
 
 
 # -- Environments ---------------------------------------------------------------------------------
@@ -114,30 +134,20 @@ def child_environment(env: str) -> dict:
     return environ
 
 
-_SPECS = None
-
-
+@functools.lru_cache(maxsize=None)
 def env_specs():
     """shield/envs.py's ENV_SPECS, loaded from the file alone: the `shield` package would import jax
     and scikit-learn (seconds) for what is a table lookup here."""
-    global _SPECS
-    if _SPECS is None:
-        try:
-            path = os.path.join(REPO, "shield", "envs.py")
-            loader = importlib.util.spec_from_file_location("_grid_shield_envs", path)
-            module = importlib.util.module_from_spec(loader)
-            sys.modules[loader.name] = module  # dataclasses resolve annotations through sys.modules
-            loader.loader.exec_module(module)
-        except Exception:  # envs.py grew package-relative imports: take the slow way
-            from shield import envs as module
-        _SPECS = module.ENV_SPECS
-    return _SPECS
+    try:
+        return _load_file("_grid_shield_envs", os.path.join(REPO, "shield", "envs.py")).ENV_SPECS
+    except Exception:  # envs.py grew package-relative imports: take the slow way
+        from shield.envs import ENV_SPECS
+        return ENV_SPECS
 
 
 def env_spec(env_id: str):
     if ":" in env_id:  # a user's env, `module:Env-v0`: its module registers it with the real shield package
-        if REPO not in sys.path:
-            sys.path.insert(0, REPO)
+        _repo_on_path()
         from shield.envs import EnvSpecError, resolve_env
 
         try:
@@ -155,10 +165,7 @@ def canonical_env(env_id: str) -> str:
     """The name of an env in the grid: the paper's name for the four paper envs, whatever alias was given;
     a user's `module:Env-v0` as given (its directory is `Env-v0`, see env_dir)."""
     spec = env_spec(env_id)
-    for name in PAPER_ENVS:
-        if name == spec.gym_id or name in spec.aliases:
-            return name
-    return env_id
+    return next((name for name in PAPER_ENVS if name == spec.gym_id or name in spec.aliases), env_id)
 
 
 def env_dir(env: str) -> str:
@@ -169,30 +176,23 @@ def env_dir(env: str) -> str:
 # -- Cells ----------------------------------------------------------------------------------------
 def parse_flags(flags) -> list[tuple[str, str | None]]:
     """['--epsilon', '0.7', '--no-shield', '--x=1'] -> [('epsilon', '0.7'), ('no-shield', None), ('x', '1')]."""
-    out, i, flags = [], 0, list(flags)
-    while i < len(flags):
-        tok = flags[i]
+    out, flags = [], list(flags)
+    tokens = iter(enumerate(flags))
+    for i, tok in tokens:
         if not tok.startswith("--") or len(tok) < 3:
             raise GridError(f"expected a --flag, got {tok!r} in {shlex.join(flags)!r}")
         name, eq, value = tok[2:].partition("=")
-        name = name.replace("_", "-")
-        if not eq:
-            if i + 1 < len(flags) and not flags[i + 1].startswith("--"):
-                value, i = flags[i + 1], i + 1
-            else:
-                value = None
-        out.append((name, value))
-        i += 1
+        if not eq:  # `--name value` (the value is consumed) or a bare `--name`
+            takes_next = i + 1 < len(flags) and not flags[i + 1].startswith("--")
+            value = next(tokens)[1] if takes_next else None
+        out.append((name.replace("_", "-"), value))
     return out
 
 
 def flags_tag(flags) -> str:
     """A short, filesystem-safe tag naming extra flags: ('--epsilon', '0.7') -> 'eps0.7'."""
-    parts = []
-    for name, value in parse_flags(flags):
-        part = ABBREV.get(name, name) + ("" if value is None else value)
-        parts.append(re.sub(r"[^A-Za-z0-9.+-]", "-", part))
-    return "_".join(parts)
+    return "_".join(re.sub(r"[^A-Za-z0-9.+-]", "-", ABBREV.get(name, name) + ("" if value is None else value))
+                    for name, value in parse_flags(flags))
 
 
 def cell_name(algo: str, flags=()) -> str:
@@ -202,10 +202,7 @@ def cell_name(algo: str, flags=()) -> str:
 
 def algo_of_cell(cell: str) -> str | None:
     """The algorithm of a cell name (the longest algorithm name it starts with)."""
-    for algo in sorted(ALGOS, key=len, reverse=True):
-        if cell == algo or cell.startswith(algo + "_"):
-            return algo
-    return None
+    return next((a for a in sorted(ALGOS, key=len, reverse=True) if cell == a or cell.startswith(a + "_")), None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,6 +218,11 @@ class Job:
     @property
     def cell(self) -> str:
         return cell_name(self.algo, self.flags)
+
+    @property
+    def name(self) -> str:
+        """`<env>/<cell>/seed<k>`, as the messages name the run."""
+        return f"{env_dir(self.env)}/{self.cell}/seed{self.seed}"
 
     @property
     def script(self) -> str:
@@ -265,7 +267,7 @@ def plan(grids=(), algos=None, envs=None, seeds=(1, 2, 3, 4, 5), flags=(), varia
     unknown = [a for a in (algos or ()) if a not in ALGOS]
     if unknown:
         raise GridError(f"unknown algorithm(s) {unknown}; choose from {sorted(ALGOS)}")
-    wanted_envs = None if envs is None else {canonical_env(e) for e in envs}
+    wanted_envs = None if envs is None else list(dict.fromkeys(canonical_env(e) for e in envs))
     if grids:
         base = []
         for g in grids:
@@ -273,61 +275,36 @@ def plan(grids=(), algos=None, envs=None, seeds=(1, 2, 3, 4, 5), flags=(), varia
                 raise GridError(f"unknown grid {g!r}; choose from {sorted(GRIDS)}")
             base += [c for c in GRIDS[g] if (algos is None or c[0] in algos)
                      and (wanted_envs is None or c[1] in wanted_envs)]
+    elif not algos:
+        raise GridError("give --grid or --algos")
     else:
-        if not algos:
-            raise GridError("give --grid or --algos")
-        base = [(a, e, ()) for a in algos for e in (wanted_envs_order(envs) if envs else PAPER_ENVS)]
-    cells, seen = [], set()
+        base = [(a, e, ()) for a in algos for e in (wanted_envs or PAPER_ENVS)]
+    cells = []
     for algo, env, own in base:
         env = canonical_env(env)
         if ALGOS[algo][0 if env_spec(env).discrete else 1] is None:
             continue  # sac has no discrete version
-        for variant in (variants or [()]):
-            key = (algo, env, (*own, *variant, *flags))
-            if key not in seen:
-                seen.add(key)
-                cells.append(key)
-    jobs = []
-    for seed in seeds:
-        for algo, env, extra in cells:
-            jobs.append(Job(algo, env, int(seed), tuple(extra),
-                            env_spec(env).epochs if epochs is None else int(epochs), steps_per_epoch))
-    return jobs
-
-
-def wanted_envs_order(envs):
-    out = []
-    for e in envs:
-        c = canonical_env(e)
-        if c not in out:
-            out.append(c)
-    return out
+        cells += [(algo, env, (*own, *variant, *flags)) for variant in (variants or [()])]
+    cells = list(dict.fromkeys(cells))  # each cell once, where it first came
+    return [Job(algo, env, int(seed), tuple(extra), env_spec(env).epochs if epochs is None else int(epochs),
+                steps_per_epoch) for seed in seeds for algo, env, extra in cells]
 
 
 # -- Status of a run directory ---------------------------------------------------------------------
 class _Stub:
-    """Stands for every class in a checkpoint, so that reading its epoch imports nothing."""
+    """Stands for every class in a checkpoint, so that reading its epoch imports nothing: it takes
+    whatever unpickling does to an object (construct, call, set its state, append, set items)."""
 
     def __new__(cls, *args, **kwargs):
         return object.__new__(cls)
 
-    def __init__(self, *args, **kwargs):
+    def _ignore(self, *args, **kwargs):
         pass
+
+    __init__ = __setstate__ = append = extend = __setitem__ = _ignore
 
     def __call__(self, *args, **kwargs):
         return _Stub()
-
-    def __setstate__(self, state):
-        pass
-
-    def append(self, x):
-        pass
-
-    def extend(self, xs):
-        pass
-
-    def __setitem__(self, key, value):
-        pass
 
 
 class _StubUnpickler(pickle.Unpickler):
@@ -340,8 +317,7 @@ def checkpoint_epoch(path: str) -> int | None:
     for unpickler in (_StubUnpickler, pickle.Unpickler):
         try:
             with open(path, "rb") as f:
-                payload = unpickler(f).load()
-            return int(payload["epoch"])
+                return int(unpickler(f).load()["epoch"])
         except Exception:
             continue
     return None
@@ -349,18 +325,11 @@ def checkpoint_epoch(path: str) -> int | None:
 
 def metrics_epochs(path: str) -> set[int]:
     """The epochs logged in a metrics.csv (a torn last line is ignored)."""
-    import csv
-
     epochs = set()
-    try:
-        with open(path, newline="") as f:
-            for row in csv.DictReader(f):
-                try:
-                    epochs.add(int(row["epoch"]))
-                except (KeyError, TypeError, ValueError):
-                    pass
-    except OSError:
-        pass
+    with contextlib.suppress(OSError), open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                epochs.add(int(row["epoch"]))
     return epochs
 
 
@@ -392,11 +361,12 @@ def run_status(seed_dir: str, target_epochs: int) -> Status:
                       if os.path.isdir(os.path.join(seed_dir, d)) and not d.startswith("."))
     with_ckpt = [d for d in children if os.path.isfile(os.path.join(d, CHECKPOINT))]
     stale = tuple(d for d in children if d not in with_ckpt)
+    every_epoch = range(1, target_epochs + 1)
     if not with_ckpt:
         # A run committed to git has no checkpoint (results/ keeps only metrics.csv and config.json):
         # every epoch logged means finished, so another checkout does not train it again.
         for d in children:
-            if metrics_epochs(os.path.join(d, "metrics.csv")).issuperset(range(1, target_epochs + 1)):
+            if metrics_epochs(os.path.join(d, "metrics.csv")).issuperset(every_epoch):
                 return Status("finished", d, target_epochs, target_epochs)
         return Status("fresh", stale=stale)
     if len(with_ckpt) > 1:
@@ -404,7 +374,7 @@ def run_status(seed_dir: str, target_epochs: int) -> Status:
     run_dir = with_ckpt[0]
     logged = metrics_epochs(os.path.join(run_dir, "metrics.csv"))
     epoch = checkpoint_epoch(os.path.join(run_dir, CHECKPOINT))
-    complete = logged.issuperset(range(1, target_epochs + 1)) and epoch is not None and epoch >= target_epochs
+    complete = logged.issuperset(every_epoch) and epoch is not None and epoch >= target_epochs
     return Status("finished" if complete else "interrupted", run_dir, epoch, len(logged), stale)
 
 
@@ -416,27 +386,19 @@ def read_request(seed_dir: str) -> dict | None:
         return None
 
 
-def request_conflict(old: dict | None, job: Job) -> str | None:
-    """Why an existing run cannot serve as `job` (other flags or steps per epoch), None if it can."""
-    if old is None:
-        return None
-    new = job.request()
-    for key in ("script", "flags", "steps_per_epoch"):
-        if old.get(key) != new[key]:
-            return f"it was started with {key}={old.get(key)!r}, this grid asks for {new[key]!r}"
-    return None
-
-
 def classify(job: Job, root: str) -> tuple[Status, str | None]:
-    """The run's status, and why its existing run directory cannot serve as `job` (None if it can)."""
+    """The run's status, and why its existing run directory cannot serve as `job` (None if it can): it was
+    started with other flags or steps per epoch."""
     seed_dir = job.seed_dir(root)
     status = run_status(seed_dir, job.epochs)
-    conflict = None
-    if status.state in ("finished", "interrupted"):
-        conflict = request_conflict(read_request(seed_dir), job)
-        if conflict:
-            conflict = f"{seed_dir}: {conflict}; use another --root or remove that directory"
-    return status, conflict
+    old = read_request(seed_dir) if status.state in ("finished", "interrupted") else None
+    if old is not None:
+        new = job.request()
+        for key in ("script", "flags", "steps_per_epoch"):
+            if old.get(key) != new[key]:
+                return status, (f"{seed_dir}: it was started with {key}={old.get(key)!r}, this grid asks for "
+                                f"{new[key]!r}; use another --root or remove that directory")
+    return status, None
 
 
 def try_lock(seed_dir: str):
@@ -455,10 +417,9 @@ def is_locked(seed_dir: str) -> bool:
     if not os.path.isfile(os.path.join(seed_dir, LOCK)):
         return False
     fd = try_lock(seed_dir)
-    if fd is None:
-        return True
-    os.close(fd)
-    return False
+    if fd is not None:
+        os.close(fd)
+    return fd is None
 
 
 # -- Running ---------------------------------------------------------------------------------------
@@ -486,14 +447,12 @@ class Runner:
         self.stops += 1
         sig = signal.SIGTERM if self.stops <= 2 else signal.SIGKILL
         for p in list(self.running):
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(p.pid, sig)
-            except ProcessLookupError:
-                pass
         what = {1: "each run checkpoints after its current epoch; Ctrl-C again to stop them now",
-                2: "stopping them now (their last checkpoint is intact); Ctrl-C again to kill them"}.get(self.stops,
-                                                                                                   "killed")
-        self.echo(f"[{signal.Signals(signum).name}] no new runs; waiting for {len(self.running)} running: {what}")
+                2: "stopping them now (their last checkpoint is intact); Ctrl-C again to kill them"}
+        self.echo(f"[{signal.Signals(signum).name}] no new runs; waiting for {len(self.running)} running: "
+                  f"{what.get(self.stops, 'killed')}")
 
     def _start(self, job: Job) -> str:
         """Start or resume `job`; returns what happened ("started", "resumed", "finished", "busy", an error)."""
@@ -518,14 +477,13 @@ class Runner:
                     shutil.rmtree(stale)
                 with open(os.path.join(seed_dir, REQUEST), "w") as f:
                     json.dump(job.request(), f, indent=2)
-                cmd, what = job.start_command(self.root, track=self.track,
-                                              checkpoint_every=self.checkpoint_every), "started"
+                cmd = job.start_command(self.root, track=self.track, checkpoint_every=self.checkpoint_every)
+                what = "started"
             log = open(os.path.join(seed_dir, LOG), "a")
             log.write(f"\n=== {datetime.datetime.now().isoformat(timespec='seconds')} {what}: {shlex.join(cmd)}\n")
             log.flush()
             proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                    start_new_session=True, pass_fds=(fd,),
-                                    env=child_environment(job.env))
+                                    start_new_session=True, pass_fds=(fd,), env=child_environment(job.env))
         except BaseException:
             os.close(fd)
             raise
@@ -540,18 +498,17 @@ class Runner:
         log.write(f"=== exit status {rc}\n")
         log.close()
         os.close(fd)
-        seed_dir = job.seed_dir(self.root)
-        status = run_status(seed_dir, job.epochs)
-        name = f"{env_dir(job.env)}/{job.cell}/seed{job.seed}"
+        status = run_status(job.seed_dir(self.root), job.epochs)
         if status.state == "finished":
             self.done.append(job)
-            self.echo(f"done     {name}")
+            self.echo(f"done     {job.name}")
         elif rc == 130 or (self.stops and rc in (-signal.SIGTERM, -signal.SIGKILL)):
-            self.echo(f"stopped  {name}: {status.describe(job.epochs)}")
+            self.echo(f"stopped  {job.name}: {status.describe(job.epochs)}")
         else:
             self.failed.append(job)
-            self.echo(f"FAILED   {name} (exit status {rc}; {status.describe(job.epochs)}); "
-                      f"{os.path.join(seed_dir, LOG)} ends with:\n{_tail(os.path.join(seed_dir, LOG))}")
+            log_path = os.path.join(job.seed_dir(self.root), LOG)
+            self.echo(f"FAILED   {job.name} (exit status {rc}; {status.describe(job.epochs)}); "
+                      f"{log_path} ends with:\n{_tail(log_path)}")
 
     def run(self) -> int:
         from tqdm import tqdm
@@ -561,7 +518,7 @@ class Runner:
             status, conflict = classify(job, self.root)
             if conflict:
                 self.failed.append(job)
-                self.echo(f"FAILED   {env_dir(job.env)}/{job.cell}/seed{job.seed}: {conflict}")
+                self.echo(f"FAILED   {job.name}: {conflict}")
             elif status.state == "finished":
                 finished += 1
             else:
@@ -577,21 +534,20 @@ class Runner:
             while self.running or (pending and not self.stops):
                 while pending and not self.stops and len(self.running) < self.workers:
                     job = pending.popleft()
-                    name = f"{env_dir(job.env)}/{job.cell}/seed{job.seed}"
                     try:
                         what = self._start(job)
                     except (GridError, OSError) as e:
                         self.failed.append(job)
-                        self.echo(f"FAILED   {name}: {e}")
+                        self.echo(f"FAILED   {job.name}: {e}")
                         continue
                     if what == "finished":
                         self.done.append(job)
                         bar.update(1)
                     elif what == "busy":
                         self.skipped.append(job)
-                        self.echo(f"busy     {name}: another process holds its lock; left alone")
+                        self.echo(f"busy     {job.name}: another process holds its lock; left alone")
                     else:
-                        self.echo(f"{what:8} {name}")
+                        self.echo(f"{what:8} {job.name}")
                     bar.set_postfix(running=len(self.running), failed=len(self.failed), refresh=True)
                 for proc in [p for p in self.running if p.poll() is not None]:
                     self._finish(proc)
@@ -602,23 +558,23 @@ class Runner:
             for s, h in old.items():
                 signal.signal(s, h)
             bar.close()
-        total_done = finished + len(self.done)
-        print(f"{total_done}/{len(self.jobs)} runs finished under {self.root}"
-              + (f"; {len(self.failed)} failed: " + ", ".join(f"{env_dir(j.env)}/{j.cell}/seed{j.seed}" for j in self.failed)
-                 if self.failed else "")
-              + (f"; {len(self.skipped)} busy (held by another process)" if self.skipped else ""), file=sys.stderr)
+        summary = f"{finished + len(self.done)}/{len(self.jobs)} runs finished under {self.root}"
+        if self.failed:
+            summary += f"; {len(self.failed)} failed: " + ", ".join(j.name for j in self.failed)
+        if self.skipped:
+            summary += f"; {len(self.skipped)} busy (held by another process)"
+        print(summary, file=sys.stderr)
         if self.stops:
             print("interrupted: rerun the same command to continue (finished runs are skipped, "
                   "interrupted ones resume from their checkpoint)", file=sys.stderr)
             return 130
-        if self.failed:
-            return 1
-        return EXIT_BUSY if self.skipped else 0
+        return 1 if self.failed else EXIT_BUSY if self.skipped else 0
 
 
+# -- Checks before anything is written -------------------------------------------------------------
 def check_root(root: str) -> None:
     """Refuse a --root that cannot be created or written, before anything is."""
-    sys.path.insert(0, REPO)
+    _repo_on_path()
     from shield.runs import ArgumentError, check_output_dir
 
     try:
@@ -635,17 +591,16 @@ def _refusal(text: str) -> str:
     return (lines[1] if len(lines) > 1 else lines[0] if lines else "refused by its parser")[:300]
 
 
-_SCRIPT_MODULES = {}
+@functools.lru_cache(maxsize=None)
+def _script_module(script: str):
+    return _load_file("_grid_check_" + re.sub(r"\W", "_", script), os.path.join(REPO, script))
 
 
 def check_commands(jobs, root: str) -> None:
     """Each distinct command of a run still to start, parsed and validated by its training script's
     own parser, in this process and writing nothing: a bad flag or value (e.g. a --steps-per-epoch
     the envs do not divide) stops the grid here in one line, before any run directory exists."""
-    import contextlib
-    import io
-
-    sys.path.insert(0, REPO)
+    _repo_on_path()
     from shield.runs import ArgumentError, parse
 
     checked = set()
@@ -657,25 +612,18 @@ def check_commands(jobs, root: str) -> None:
         if key in checked:
             continue
         checked.add(key)
-        if job.script not in _SCRIPT_MODULES:
-            name = "_grid_check_" + re.sub(r"\W", "_", job.script)
-            loader = importlib.util.spec_from_file_location(name, os.path.join(REPO, job.script))
-            module = importlib.util.module_from_spec(loader)
-            sys.modules[name] = module
-            loader.loader.exec_module(module)
-            _SCRIPT_MODULES[job.script] = module
-        module = _SCRIPT_MODULES[job.script]
-        shown = shlex.join(["python", job.script, *argv[:-3]])  # without --output-dir and --quiet
+        module = _script_module(job.script)
         err = io.StringIO()
         try:
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
                 parse(module.Args, os.path.splitext(os.path.basename(job.script))[0], module.validate, argv)
-        except ArgumentError as e:
-            raise GridError(f"{env_dir(job.env)}/{job.cell}: `{shown}` would be refused: {e}") from None
-        except SystemExit as e:
-            raise GridError(f"{env_dir(job.env)}/{job.cell}: `{shown}` would be refused: {_refusal(err.getvalue())}") from None
+        except (ArgumentError, SystemExit) as e:
+            why = e if isinstance(e, ArgumentError) else _refusal(err.getvalue())
+            shown = shlex.join(["python", job.script, *argv[:-3]])  # without --output-dir and --quiet
+            raise GridError(f"{env_dir(job.env)}/{job.cell}: `{shown}` would be refused: {why}") from None
 
 
+# -- Command line ----------------------------------------------------------------------------------
 def log_invocation(root: str, jobs, argv, script: str = __file__) -> None:
     """Append this invocation and the runs it planned to `<root>/grid_commands.jsonl` (for the report)."""
     os.makedirs(root, exist_ok=True)
@@ -715,20 +663,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _glue_flag_values(argv):
     """`--variant --no-shield` -> `--variant=--no-shield`: argparse would read the value as an option."""
-    out, i = [], 0
-    while i < len(argv):
-        if argv[i] in ("--variant", "--flags") and i + 1 < len(argv):
-            out.append(f"{argv[i]}={argv[i + 1]}")
-            i += 2
-        else:
-            out.append(argv[i])
-            i += 1
+    out, tokens = [], iter(argv)
+    for tok in tokens:
+        value = next(tokens, None) if tok in ("--variant", "--flags") else None
+        out.append(tok if value is None else f"{tok}={value}")
     return out
+
+
+def print_plan(jobs, root: str, track: bool, checkpoint_every: int | None) -> None:
+    """--dry-run: the status of every run, and the command that would start or resume it."""
+    for job in jobs:
+        status, conflict = classify(job, root)
+        what, cmd = status.describe(job.epochs), None
+        if is_locked(job.seed_dir(root)):
+            what = "running (lock held)"
+        elif conflict:
+            what = f"conflict: {conflict}"
+        elif status.state == "interrupted":
+            cmd = job.resume_command(status.run_dir)
+        elif status.state == "fresh":
+            cmd = job.start_command(root, track=track, checkpoint_every=checkpoint_every)
+        print(f"# {job.name}: {what}")
+        if cmd:
+            print(shlex.join(cmd))
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(_glue_flag_values(argv))
+    root = os.path.abspath(args.root)
     try:
         if args.workers < 1:
             raise GridError("--workers must be >= 1")
@@ -737,39 +700,15 @@ def main(argv=None) -> int:
                 raise GridError(f"--{name.replace('_', '-')} must be positive")
         jobs = plan(args.grid, args.algos, args.envs, args.seeds, shlex.split(args.flags),
                     [tuple(shlex.split(v)) for v in args.variant], args.epochs, args.steps_per_epoch)
-    except GridError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if not jobs:
-        print("error: the grid is empty (check --grid / --algos / --envs)", file=sys.stderr)
-        return 2
-    root = os.path.abspath(args.root)
-    try:
+        if not jobs:
+            raise GridError("the grid is empty (check --grid / --algos / --envs)")
         check_root(root)
         check_commands(jobs, root)
     except GridError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.dry_run:
-        for job in jobs:
-            seed_dir = job.seed_dir(root)
-            status, conflict = classify(job, root)
-            if is_locked(seed_dir):
-                what, cmd = "running (lock held)", None
-            elif conflict:
-                what, cmd = f"conflict: {conflict}", None
-            elif status.state == "finished":
-                what, cmd = status.describe(job.epochs), None
-            elif status.state == "interrupted":
-                what, cmd = status.describe(job.epochs), job.resume_command(status.run_dir)
-            elif status.state == "ambiguous":
-                what, cmd = status.describe(job.epochs), None
-            else:
-                what, cmd = status.describe(job.epochs), job.start_command(root, track=args.track,
-                                                                           checkpoint_every=args.checkpoint_every)
-            print(f"# {env_dir(job.env)}/{job.cell}/seed{job.seed}: {what}")
-            if cmd:
-                print(shlex.join(cmd))
+        print_plan(jobs, root, args.track, args.checkpoint_every)
         return 0
     log_invocation(root, jobs, argv)
     return Runner(jobs, root, args.workers, args.track, args.checkpoint_every).run()
