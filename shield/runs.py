@@ -257,8 +257,11 @@ def evaluate_run(args, spec, actor_template, greedy_action, shielded_action=None
         except Exception as e:
             raise ArgumentError(f"--evaluate: {args.evaluate}/actor.msgpack does not fit this script's actor "
                                 f"({type(e).__name__}: {e})")
-    act = lambda obs: greedy_action(params, obs)
-    if getattr(args, "eval_shield", False):
+    shielded = getattr(args, "eval_shield", False)  # the baselines have no shield, nor the flag
+    if not shielded:
+        def act(obs):
+            return greedy_action(params, obs)
+    else:
         path = os.path.join(args.evaluate, "shield.pkl")
         require(os.path.isfile(path), f"--eval-shield: {args.evaluate!r} has no shield.pkl")
         try:
@@ -294,7 +297,7 @@ def evaluate_run(args, spec, actor_template, greedy_action, shielded_action=None
             raise
         fail(f"--capture-video: rendering or encoding failed ({type(e).__name__}: {e}); without it the "
              "evaluation runs", code=1)
-    print(evaluation_line(result, args.evaluate, getattr(args, "eval_shield", False)))
+    print(evaluation_line(result, args.evaluate, shielded))
     if video_dir is not None:
         print(f"video: {os.path.join(video_dir, 'evaluate-episode-0.mp4')}")
 
