@@ -149,6 +149,10 @@ class Args:
     """maximum tree depth (default: unlimited, as sklearn)"""
     shield_memory: int = 20_000
     """safe samples kept in the shield's reservoir (every unsafe sample is kept)"""
+    shield_fit: Literal["paper", "background"] = "paper"
+    """beyond the paper: "background" fits the forest on another thread while collection goes on (sklearn
+    builds trees without the GIL); each fit takes effect at the next refit or at the end of its epoch,
+    steps fixed in advance, so runs stay reproducible (but differ from "paper", where it takes effect at once)"""
 
     # Evaluation and output
     eval_every: int = 10
@@ -669,7 +673,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                 # the same unsafe set from a resampled safe reservoir. With epsilon = 1 the forest is never
                 # consulted, so it is fitted once, at the end (both documented deviations, for speed).
                 if shield.has_new_unsafe and query_shield:
-                    fit_seconds += shield.fit()["seconds"]
+                    fit_seconds += shield.fit(background=args.shield_fit == "background")["seconds"]
                     recall_hits, recall_rows = recall_hits + shield.recall_hits, recall_rows + shield.recall_rows
                 episodes_since_fit = 0
         record_steps(recorded, T)
@@ -726,6 +730,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             actor_state = actor_state.replace(params=new_params)
             aux_row = {"aux_loss": float(aux_loss), "aux_kl": float(aux_kl), "distill_loss": float(distill_loss),
                        "distill_kl_ub": float(kl_ub), "distill_kl_eb": float(kl_eb)}
+        fit_seconds += shield.finish_fit()  # --shield-fit background: the epoch's last fit takes effect here
         jax.block_until_ready(actor_state.params)
         end = time.perf_counter()
         epoch_compile = compile_seconds() - compile_before

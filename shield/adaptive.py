@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pickle
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
 from typing import TYPE_CHECKING
 
@@ -16,6 +17,8 @@ from shield.forest import ForestArrays, capacities, export_forest, forest_predic
 
 if TYPE_CHECKING:
     from sklearn.ensemble import RandomForestClassifier
+
+_fit_thread: ThreadPoolExecutor | None = None  # background fits, one at a time (sklearn builds trees without the GIL)
 
 
 def one_hot_features(obs, actions, n_actions: int, xp=np):
@@ -115,6 +118,7 @@ class AdaptiveShield:
         self.n_fits = 0
         self.unsafe_at_fit = 0  # unsafe samples in the memory at the last fit
         self.forest: RandomForestClassifier | None = None
+        self._inflight: Future | None = None  # a background fit, not in force until finish_fit
         # Start the padded node capacity at 1024 per tree: the first refits then fit without
         # growing it, which would recompile the scripts' jitted action selection each time.
         self.arrays: ForestArrays = export_forest(None, self.label_columns, n_estimators, node_capacity=1024)
@@ -199,29 +203,50 @@ class AdaptiveShield:
         return x, y
 
     # -- fitting ----------------------------------------------------------------------------------
-    def fit(self) -> dict:
+    def fit(self, background: bool = False) -> dict:
         """Refit the forest on the memory (Algo 1 line 27) and re-export the compiled predictor.
-        With no unsafe sample yet there is nothing to learn: everything stays allowed."""
+        With no unsafe sample yet there is nothing to learn: everything stays allowed.
+        beyond the paper: `background` fits on another thread and returns at once; the new forest
+        takes effect at the next `fit` or `finish_fit`, a step the caller fixes in advance, so a
+        run stays reproducible. The forest is the one a plain fit of the same memory gives."""
         # sklearn (~0.8 s to import) is loaded at the first fit, not at start-up, and outside the fit's clock
         from sklearn.ensemble import RandomForestClassifier
 
         start = time.perf_counter()
+        self.finish_fit()  # a fit still in flight takes effect now, before the next one is started
         fitted = False
         if self._n_unsafe > 0:
             self._recall()
-            x, y = self.memory()
+            x, y = self.memory()  # fresh arrays: recording goes on while a background fit reads them
             forest = RandomForestClassifier(n_estimators=self.n_estimators, max_depth=self.max_depth,
                                             random_state=self.seed + self.n_fits, n_jobs=self.n_jobs)
-            self.forest = forest.fit(x, y)
-            node_cap, depth_cap = capacities(self.arrays, self.n_estimators)
-            self.arrays = export_forest(self.forest, self.label_columns, self.n_estimators, node_cap, depth_cap)
             self.n_fits += 1
             self.unsafe_at_fit = self._n_unsafe
+            if background:
+                global _fit_thread
+                _fit_thread = _fit_thread or ThreadPoolExecutor(1, thread_name_prefix="shield-fit")
+                self._inflight = _fit_thread.submit(self._fit_export, forest, x, y)
+            else:
+                self.forest, self.arrays = self._fit_export(forest, x, y)
             fitted = True
         node_cap, depth_cap = capacities(self.arrays, self.n_estimators)
         return {"fitted": fitted, "samples": self.n_safe + self._n_unsafe, "unsafe_samples": self._n_unsafe,
                 "safe_seen": self._safe_seen, "seconds": time.perf_counter() - start,
                 "node_capacity": node_cap, "depth_capacity": depth_cap}
+
+    def _fit_export(self, forest, x, y) -> tuple:
+        forest.fit(x, y)
+        node_cap, depth_cap = capacities(self.arrays, self.n_estimators)  # unchanged until the forest is installed
+        return forest, export_forest(forest, self.label_columns, self.n_estimators, node_cap, depth_cap)
+
+    def finish_fit(self) -> float:
+        """Put a background fit in force, waiting for it if needed; returns the seconds waited."""
+        if self._inflight is None:
+            return 0.0
+        start = time.perf_counter()
+        self.forest, self.arrays = self._inflight.result()
+        self._inflight = None
+        return time.perf_counter() - start
 
     def _recall(self) -> None:
         """Diagnostic: of the unsafe rows recorded since the last fit, how many the current forest
@@ -299,7 +324,9 @@ class AdaptiveShield:
     # Picklable (checkpoints pickle it whole): the compiled predictor and the exported arrays are
     # rebuilt from the forest, with the same capacities so the scripts do not recompile.
     def __getstate__(self):
-        state = {k: v for k, v in self.__dict__.items() if k not in ("_predict", "arrays")}
+        if self._inflight is not None:
+            raise RuntimeError("a background fit is in flight: finish_fit() before saving the shield")
+        state = {k: v for k, v in self.__dict__.items() if k not in ("_predict", "arrays", "_inflight")}
         state["capacities"] = capacities(self.arrays, self.n_estimators)
         return state
 
@@ -307,6 +334,7 @@ class AdaptiveShield:
         node_cap, depth_cap = state.pop("capacities", (64, 8))
         # Shields pickled before the binary discrete shield and multi-step labels existed.
         state = {"binary_actions": False, "label_horizon": 1, "_pending": None, "recall_hits": 0, "recall_rows": 0,
+                 "_inflight": None,
                  "relabel": state.get("discrete", False) and not state.get("binary_actions", False), **state}
         self.__dict__.update(state)
         self._predict = jax.jit(partial(forest_predict, n_trees=self.n_estimators))

@@ -186,6 +186,9 @@ RUNS = {
     # --n-ss-update small, so that the shield is refit (and blocks) inside 2 short epochs.
     "pendulum": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4"],
     "pendulum_again": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4"],
+    # beyond the paper: fits in the background, in force at fixed steps (twice: reproducible)
+    "pendulum_background": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4", "--shield-fit", "background"],
+    "pendulum_background_again": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4", "--shield-fit", "background"],
     "lander": ["--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85", "--n-ss-update", "2"],
     # PSPO+ with every other option as well: it runs and its diagnostics add up.
     "pendulum_plus": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4", "--variant", "plus", "--substitute-update",
@@ -199,7 +202,7 @@ def _env():
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The three short runs, started together (they are mostly single-threaded compiles)."""
+    """The short runs, started together (they are mostly single-threaded compiles)."""
     procs = {}
     for name, extra in RUNS.items():
         out = tmp_path_factory.mktemp(name)
@@ -285,10 +288,20 @@ def test_plus_variant_runs_and_its_diagnostics_add_up(runs):
     assert AdaptiveShield.load(os.path.join(r["dir"], "shield.pkl")).label_horizon == 3
 
 
+def _strip_timing(rows):
+    return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows]
+
+
 def test_determinism(runs):
-    a, b = runs["pendulum"]["rows"], runs["pendulum_again"]["rows"]
-    strip = lambda rows: [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows]
-    assert strip(a) == strip(b)
+    assert _strip_timing(runs["pendulum"]["rows"]) == _strip_timing(runs["pendulum_again"]["rows"])
+
+
+def test_background_fits_are_reproducible_and_take_effect_later(runs):
+    paper, bg = runs["pendulum"]["rows"], runs["pendulum_background"]["rows"]
+    assert _strip_timing(bg) == _strip_timing(runs["pendulum_background_again"]["rows"])
+    assert int(bg[-1]["shield_fits"]) > 0
+    # The first fit is of the same memory either way; in the background it is in force only later.
+    assert _strip_timing(bg) != _strip_timing(paper)
 
 
 # -- bad input -------------------------------------------------------------------------------------

@@ -452,3 +452,49 @@ def test_memory_with_unsafe_samples_only():
     continuous.record(obs, np.zeros((20, 1)), np.ones(20, bool))
     continuous.fit()
     np.testing.assert_array_equal(continuous.unsafe_prob(obs[:2], np.zeros((2, 1))), [1.0, 1.0])
+
+
+# -- background fits (--shield-fit background) -------------------------------------------------------
+
+def test_background_fit_is_the_plain_fit_in_force_only_after_finish_fit():
+    rng = np.random.default_rng(11)
+    data = [discrete_data(rng, 1500) for _ in range(2)]
+    obs = rng.normal(size=(256, 3)).astype(np.float32)
+    plain, bg = (AdaptiveShield(obs_dim=3, n_actions=4, n_estimators=8, memory_cap=1000, seed=9, n_jobs=1)
+                 for _ in range(2))
+    answers = []
+    for chunk in data:  # two refits each, the second on a memory the first fit did not see
+        before = bg.unsafe_prob(obs, np.full(256, 1))
+        plain.record(*chunk)
+        bg.record(*chunk)
+        plain.fit()
+        assert bg.fit(background=True)["fitted"]
+        # Recording goes on while the fit runs: it must not reach the forest being fitted.
+        bg.record(*discrete_data(np.random.default_rng(5), 300))
+        plain.record(*discrete_data(np.random.default_rng(5), 300))
+        np.testing.assert_array_equal(bg.unsafe_prob(obs, np.full(256, 1)), before)  # not in force yet
+        with pytest.raises(RuntimeError, match="in flight"):
+            bg.save("/dev/null")
+        assert bg.finish_fit() >= 0.0
+        answers.append(plain.unsafe_prob(obs, np.full(256, 1)))
+        for a in range(4):
+            np.testing.assert_array_equal(bg.unsafe_prob(obs, np.full(256, a)), plain.unsafe_prob(obs, np.full(256, a)))
+        np.testing.assert_array_equal(bg.forest.predict_proba(obs), plain.forest.predict_proba(obs))
+    assert not np.array_equal(answers[0], answers[1])  # the second fit changed something
+    assert bg.finish_fit() == 0.0 and bg.n_fits == plain.n_fits == 2
+
+
+def test_a_new_fit_puts_the_one_in_flight_in_force_first():
+    rng = np.random.default_rng(12)
+    obs = rng.normal(size=(256, 3)).astype(np.float32)
+    chained = AdaptiveShield(obs_dim=3, n_actions=4, n_estimators=8, seed=1, n_jobs=1)
+    chained.record(*discrete_data(rng, 1500))
+    chained.fit(background=True)
+    recall_forest = chained._inflight.result()[0]  # the forest the next fit's recall must use
+    chained.record(*discrete_data(rng, 1500))
+    chained.fit(background=True)  # waits for the first and puts it in force before starting
+    assert chained.forest is recall_forest
+    chained.finish_fit()
+    assert chained.forest is not recall_forest and chained.n_fits == 2
+    want = reference_probs(chained.forest, obs, chained.label_columns)
+    np.testing.assert_allclose(chained.unsafe_prob(obs, np.full(256, 3)), want[:, 3], atol=TOL)
