@@ -103,7 +103,7 @@ def test_table2_runs_run_only_envs_whose_shield_blocks_and_label_rows_with_the_c
         calls.append(cmd)
         _run(pathlib.Path(cmd[cmd.index("--output-dir") + 1]), "run",
              {"gym_id": "InvertedPendulum-v5", "epochs": 100, "steps_per_epoch": 4000, "epsilon": 0.9}, 1.0, 100, fits=9)
-        return type("R", (), {"returncode": 0, "stderr": ""})()
+        return type("R", (), {"returncode": 0, "stdout": "", "stderr": ""})()
 
     monkeypatch.setattr(speed.subprocess, "run", fake_run)
     specs = [(env, resolve_env(env, verbose=False)) for env in ("CartPole-v1", "InvertedPendulum-v2")]
@@ -115,7 +115,7 @@ def test_table2_runs_run_only_envs_whose_shield_blocks_and_label_rows_with_the_c
     np.testing.assert_allclose(share["share"], 0.1)
 
     monkeypatch.setattr(speed.subprocess, "run",
-                        lambda cmd, **kw: type("R", (), {"returncode": 2, "stderr": "error: bad\n"})())
+                        lambda cmd, **kw: type("R", (), {"returncode": 2, "stdout": "", "stderr": "error: bad\n"})())
     (failed,) = speed.table2_runs(specs, timeout=10)
     assert failed["error"] == "rc=2; error: bad"
 
