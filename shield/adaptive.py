@@ -218,8 +218,10 @@ class AdaptiveShield:
         if self._n_unsafe > 0:
             self._recall()
             x, y = self.memory()  # fresh arrays: recording goes on while a background fit reads them
+            # A background fit leaves one core to the loop; n_jobs never changes the forest.
+            n_jobs = max(1, self.n_jobs - 1) if background else self.n_jobs
             forest = RandomForestClassifier(n_estimators=self.n_estimators, max_depth=self.max_depth,
-                                            random_state=self.seed + self.n_fits, n_jobs=self.n_jobs)
+                                            random_state=self.seed + self.n_fits, n_jobs=n_jobs)
             self.n_fits += 1
             self.unsafe_at_fit = self._n_unsafe
             if background:

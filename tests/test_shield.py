@@ -460,7 +460,8 @@ def test_background_fit_is_the_plain_fit_in_force_only_after_finish_fit():
     rng = np.random.default_rng(11)
     data = [discrete_data(rng, 1500) for _ in range(2)]
     obs = rng.normal(size=(256, 3)).astype(np.float32)
-    plain, bg = (AdaptiveShield(obs_dim=3, n_actions=4, n_estimators=8, memory_cap=1000, seed=9, n_jobs=1)
+    # n_jobs=2: the background fit runs on one thread fewer, the plain one on two; the forests are the same.
+    plain, bg = (AdaptiveShield(obs_dim=3, n_actions=4, n_estimators=8, memory_cap=1000, seed=9, n_jobs=2)
                  for _ in range(2))
     answers = []
     for chunk in data:  # two refits each, the second on a memory the first fit did not see
