@@ -16,8 +16,7 @@ import json
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from report import YLABELS, _plot_lines, env_order, read_metrics  # noqa: E402
+from report import YLABELS, _plot_lines, env_order, read_metrics
 
 COLUMNS = ("cumulative_failures", "episodic_return")
 IGNORED = {"--seed", "--output-dir", "--quiet", "--resume", "--track", "--env-id", "--checkpoint-every",

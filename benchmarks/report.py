@@ -3,34 +3,12 @@
     python benchmarks/report.py                                    # results/runs -> results/README.md
     python benchmarks/report.py --root /tmp/grid --out /tmp/grid_report/README.md
 
-Reads every `<root>/<env>/<cell>/seed<k>/<run>/` (config.json, metrics.csv, checkpoint.pkl) and
-reports only what is there:
-
-  * Table 2 of the paper reproduced: failed / total episodes over all of training
-    (cumulative_failures / cumulative_episodes of the last row), mean +- std over seeds, beside
-    the paper's numbers, with PSPO+ (`--variant plus`) beside PSPO;
-  * PSPO against PPO (BASE1) per environment: the failure reduction against the paper's margin,
-    and whether PSPO's final return is within 5% of PPO's or better, stated as pass / falls short;
-  * PSPO+ (the cells of run_grid.py's `plus` grid) against PPO: the issue's acceptance test;
-  * PSPO against every baseline (PPO, SAC, VPG): fewer failures or not, return not worse or not;
-  * the shield's statistics and diagnostics (substitutions, failures after them, recall) per cell;
-  * every cell's final average return (mean `episodic_return` over the last 10 epochs), its
-    shield-free evaluation return and failure rate at the end (the last non-empty values);
-  * screening runs (`--screen-root`, default results/screen when it exists; same layout, short
-    budgets) against the committed PPO and PSPO cells truncated at the screening budget;
-  * figures (PNG, beside the README): cumulative failures and average return vs epoch per
-    environment (the paper's Fig. 4 and 5), the epsilon sweep on InvertedPendulum (Fig. 3) and
-    the ablations, each with the mean over seeds and a min-max band;
-  * the commands that produced it (`<root>/grid_commands.jsonl`, written by the runner, and this
-    report's own command) and which runs are missing or incomplete.
-
-Only finished runs (every epoch logged, checkpoint at the last epoch) enter the numbers and figures;
-the others are listed. Standard deviations are over seeds with ddof=1 ("-" with one seed).
+Only finished runs (every epoch logged, checkpoint at the last epoch) enter the numbers and the figures; the
+others are listed. Each section of the report says how its numbers are made.
 """
 
-from __future__ import annotations
-
 import argparse
+import contextlib
 import csv
 import datetime
 import glob
@@ -43,26 +21,20 @@ import warnings
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from run_grid import (COMMANDS_LOG, GRIDS, PAPER_ENVS, REPO, algo_of_cell, cell_name, is_locked,  # noqa: E402
-                      read_request, run_status)
+from run_grid import (COMMANDS_LOG, GRIDS, PAPER_ENVS, REPO, algo_of_cell, cell_name, is_locked, read_request,
+                      run_status)
 
-# Table 2 of the paper (../shared/paper/pspo-paper.txt, "Table 2: ... number of safety infractions
-# vs. the total number of episodes ... for fixed number of training epochs"): failed / total
-# episodes; CartPole-v1 and InvertedPendulum-v2 100 epochs, the LunarLanders 200 (of 4000 steps).
-PAPER_TABLE2 = {
-    "ppo": {"CartPole-v1": (813, 1510), "InvertedPendulum-v2": (1807, 2120), "LunarLander-v2": (552, 1108),
-            "LunarLanderContinuous-v2": (591, 1417)},
+# Table 2 of the paper (../shared/paper/pspo-paper.txt): failed / total episodes for a fixed number of
+# training epochs, CartPole-v1 and InvertedPendulum-v2 100, the LunarLanders 200 (of 4000 steps).
+PAPER_TABLE2 = {  # in PAPER_ENVS order
+    "ppo": dict(zip(PAPER_ENVS, [(813, 1510), (1807, 2120), (552, 1108), (591, 1417)])),
     "sac": {"InvertedPendulum-v2": (2056, 2397), "LunarLanderContinuous-v2": (307, 891)},
-    "vpg": {"CartPole-v1": (5011, 5054), "InvertedPendulum-v2": (7038, 7038), "LunarLander-v2": (2092, 3682),
-            "LunarLanderContinuous-v2": (1107, 2282)},
-    "pspo": {"CartPole-v1": (715, 1408), "InvertedPendulum-v2": (1505, 1823), "LunarLander-v2": (421, 1144),
-             "LunarLanderContinuous-v2": (263, 1099)},
+    "vpg": dict(zip(PAPER_ENVS, [(5011, 5054), (7038, 7038), (2092, 3682), (1107, 2282)])),
+    "pspo": dict(zip(PAPER_ENVS, [(715, 1408), (1505, 1823), (421, 1144), (263, 1099)])),
 }
-PAPER_EPOCHS = {"CartPole-v1": 100, "InvertedPendulum-v2": 100, "LunarLander-v2": 200, "LunarLanderContinuous-v2": 200}
+PAPER_EPOCHS = dict(zip(PAPER_ENVS, (100, 100, 200, 200)))
 PAPER_STEPS = 4000
-# PSPO's failure reduction relative to PPO in the paper: 1 - failed(PSPO) / failed(PPO) of Table 2
-# (CartPole 12%, InvertedPendulum 17%, LunarLander 24%, LunarLanderContinuous 55%).
+# The paper's failure reduction of PSPO against PPO: 12% CartPole, 17% InvertedPendulum, 24% and 55% LunarLanders.
 PAPER_MARGIN = {env: 1 - PAPER_TABLE2["pspo"][env][0] / PAPER_TABLE2["ppo"][env][0] for env in PAPER_ENVS}
 RETURN_TOLERANCE = 0.05  # PSPO's final return must be within 5% of PPO's, or better
 LAST_EPOCHS = 10  # final return: mean episodic_return over this many last epochs
@@ -81,7 +53,6 @@ COLORS = {"ppo": "tab:blue", "sac": "tab:green", "vpg": "tab:gray", "pspo": "tab
           "shield_only": "tab:orange", "aux_only": "tab:purple"}
 
 
-# -- Reading ---------------------------------------------------------------------------------------
 def read_metrics(path: str) -> dict[str, np.ndarray]:
     """metrics.csv as column -> float array, one entry per epoch in epoch order (empty cells are NaN)."""
     with open(path, newline="") as f:
@@ -117,9 +88,8 @@ def truncated(m: dict[str, np.ndarray], epoch: int) -> dict[str, np.ndarray] | N
 
 
 def run_summary(m: dict[str, np.ndarray], last: int = LAST_EPOCHS) -> dict[str, float]:
-    """One run's numbers: failed / total episodes over all of training (the last row's cumulative
-    counts), final return (mean episodic_return over the last `last` epochs, epochs without a
-    finished episode left out), and the last non-empty shield-free evaluation."""
+    """One run's failed / total episodes (the last row), final return (mean episodic_return over the last `last`
+    epochs that have one) and last non-empty shield-free evaluation."""
     failures, episodes = float(m["cumulative_failures"][-1]), float(m["cumulative_episodes"][-1])
     return {"failures": failures, "episodes": episodes,
             "failure_fraction": failures / episodes if episodes > 0 else math.nan,
@@ -148,25 +118,20 @@ def over_seeds(ms: list[dict], column: str, per_run=np.nansum, digits=0) -> str:
 
 
 def curve_band(runs: list[dict[str, np.ndarray]], column: str):
-    """Per epoch over seeds: (epochs, mean, min, max), NaN-aware (a seed without the epoch or
-    without a value there is left out of that epoch)."""
-    epochs = sorted({int(e) for m in runs for e in m["epoch"]})
-    if not epochs:
+    """Per epoch over seeds: (epochs, mean, min, max), leaving out a seed without that epoch or a value there."""
+    epochs = np.array(sorted({int(e) for m in runs for e in m["epoch"]}))
+    if not epochs.size:
         return (np.array([]),) * 4
-    index = {e: i for i, e in enumerate(epochs)}
     grid = np.full((len(runs), len(epochs)), np.nan)
     for r, m in enumerate(runs):
-        for e, v in zip(m["epoch"], m.get(column, np.full(len(m["epoch"]), np.nan))):
-            grid[r, index[int(e)]] = v
+        grid[r, np.searchsorted(epochs, m["epoch"])] = m.get(column, np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # an epoch without any value: NaN
-        return np.array(epochs), np.nanmean(grid, 0), np.nanmin(grid, 0), np.nanmax(grid, 0)
+        return epochs, np.nanmean(grid, 0), np.nanmin(grid, 0), np.nanmax(grid, 0)
 
 
-# -- Comparisons (of aggregates: key -> (mean, std, n) over seeds) ----------------------------------
 def pspo_vs_ppo(pspo: dict, ppo: dict, env: str) -> dict:
-    """Failure reduction 1 - failed(PSPO) / failed(PPO) (means over seeds) against the paper's margin,
-    and whether PSPO's final return is at least PPO's minus 5% of |PPO's|."""
+    """Failure reduction 1 - failed(PSPO) / failed(PPO) against the paper's margin, and return_ok of the returns."""
     reduction = 1 - pspo["failures"][0] / ppo["failures"][0] if ppo["failures"][0] > 0 else math.nan
     margin = PAPER_MARGIN.get(env, math.nan)
     r_pspo, r_ppo = pspo["final_return"][0], ppo["final_return"][0]
@@ -181,10 +146,8 @@ def return_ok(r: float, r_base: float) -> bool:
 
 
 def acceptance(s: dict, ppo: dict) -> list[str]:
-    """The issue's acceptance test of a cell against PPO: the parts it misses, none when met.
-    Failures: mean <= ACCEPT_RATIO x PPO's mean; Welch t > ACCEPT_T; return: final return
-    not below PPO's minus RETURN_TOLERANCE; evaluation: final shield-free failure rate at most PPO's.
-    A part without a value (one seed, no evaluation) is missed."""
+    """The parts of the issue's acceptance test (the report's "PSPO+ against PPO") that a cell misses against
+    PPO; a part without a value (one seed, no evaluation) is missed."""
     return [part for part, ok in (
         ("failures", s["failures"][0] <= ACCEPT_RATIO * ppo["failures"][0]),
         ("Welch t", welch_t(s, ppo) > ACCEPT_T),
@@ -193,17 +156,14 @@ def acceptance(s: dict, ppo: dict) -> list[str]:
 
 
 def welch_t(cell: dict, base: dict) -> float:
-    """(failed(base) - failed(cell)) / sqrt(s_base^2 / n_base + s_cell^2 / n_cell): positive = fewer
-    failures than `base`; nan with fewer than two seeds on either side."""
+    """(failed(base) - failed(cell)) / sqrt(s_base^2 / n_base + s_cell^2 / n_cell), NaN under two seeds a side."""
     (m, sd, n), (mb, sdb, nb) = cell["failures"], base["failures"]
     se = math.sqrt(sd ** 2 / n + sdb ** 2 / nb) if n > 1 and nb > 1 else math.nan
     return (mb - m) / se if se and se > 0 else math.nan
 
 
 def why_missed(env: str, cell: str, ms: list[dict]) -> str | None:
-    """One line on where a cell's failures happened (`ms`: its runs' metrics): the shares of its failed episodes
-    that ended at a fallback step and within 5 steps of a substitution, and its mean shield recall; None
-    without the columns."""
+    """One line on where a cell's failures happened (`ms`: its runs' metrics); None without the columns."""
     ms = [m for m in ms if "fallback_failures" in m]
     failed = sum(_last_finite(m["cumulative_failures"]) for m in ms)
     if not ms or failed == 0:
@@ -220,32 +180,25 @@ def why_missed(env: str, cell: str, ms: list[dict]) -> str | None:
     return line + "."
 
 
-# -- Run directories -------------------------------------------------------------------------------
 class RunInfo:
     """One `<root>/<env>/<cell>/seed<k>/` directory: its run's config, status and, once finished, metrics."""
 
     def __init__(self, env, cell, seed, seed_dir):
         self.env, self.cell, self.seed = env, cell, seed
         self.config, self.metrics = {}, None
-        self.target = (read_request(seed_dir) or {}).get("epochs")
-        status = run_status(seed_dir, self.target or 0)  # without a target: only to find the run directory
+        target = (read_request(seed_dir) or {}).get("epochs")
+        status = run_status(seed_dir, target or 0)  # without a target: only to find the run directory
         if status.run_dir:
-            try:
-                with open(os.path.join(status.run_dir, "config.json")) as f:
-                    self.config = json.load(f)
-            except (OSError, ValueError):
-                pass
-        if self.target is None and self.config.get("epochs"):
-            self.target = int(self.config["epochs"])
-            status = run_status(seed_dir, self.target)
-        self.status, self.running = status, is_locked(seed_dir)
+            with contextlib.suppress(OSError, ValueError), open(os.path.join(status.run_dir, "config.json")) as f:
+                self.config = json.load(f)
+        if target is None and self.config.get("epochs"):
+            target = int(self.config["epochs"])
+            status = run_status(seed_dir, target)
+        self.status = status.describe(target or 0) + (", running now" if is_locked(seed_dir) else "")
         self.budget = self.config.get("epochs"), self.config.get("steps_per_epoch")
         if status.state == "finished":
             self.metrics = read_metrics(os.path.join(status.run_dir, "metrics.csv"))
         self.finished = self.metrics is not None and len(self.metrics.get("epoch", [])) > 0
-
-    def describe(self) -> str:
-        return self.status.describe(self.target or 0) + (", running now" if self.running else "")
 
 
 def discover(root: str) -> tuple[list[RunInfo], dict[tuple[str, str], list[RunInfo]]]:
@@ -260,11 +213,9 @@ def discover(root: str) -> tuple[list[RunInfo], dict[tuple[str, str], list[RunIn
     return runs, cells
 
 
-# -- Formatting ------------------------------------------------------------------------------------
 def fmt(mean, std=math.nan, digits=1) -> str:
-    if not np.isfinite(mean):
-        return "-"
-    return f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if np.isfinite(std) else "")
+    std_txt = f" ± {std:.{digits}f}" if np.isfinite(std) else ""
+    return f"{mean:.{digits}f}{std_txt}" if np.isfinite(mean) else "-"
 
 
 def pair(s: dict, base: dict, key: str, std=False, digits=1) -> str:
@@ -277,12 +228,10 @@ def budget_txt(budgets) -> str:
 
 
 def ratio(s: dict, base: dict) -> str:
-    """failed(s) / failed(base), means over seeds."""
     return f"{s['failures'][0] / base['failures'][0]:.2f}" if base["failures"][0] > 0 else "-"
 
 
 def reduction(s: dict, base: dict) -> str:
-    """1 - failed(s) / failed(base), means over seeds."""
     return pct(1 - s["failures"][0] / base["failures"][0]) if base["failures"][0] > 0 else "-"
 
 
@@ -317,7 +266,6 @@ def table(w, header: str, rows) -> None:
     w("")
 
 
-# -- Figures ---------------------------------------------------------------------------------------
 def _plot_lines(ax, lines, column, ylabel):
     """lines: [(label, color, [metrics of each seed])]."""
     for label, color, runs in lines:
@@ -328,7 +276,6 @@ def _plot_lines(ax, lines, column, ylabel):
         if len(runs) > 1:
             ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
     from matplotlib.ticker import MaxNLocator
-
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
     ax.set_ylabel(ylabel)
@@ -337,14 +284,11 @@ def _plot_lines(ax, lines, column, ylabel):
 
 def figure(path, panels, title):
     """panels: [(subplot title, lines, column, ylabel)], two a row."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = len(panels)
-    cols = min(n, 2)
-    fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(6.4 * cols, 4.2 * math.ceil(n / cols)), squeeze=False)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    n, cols = len(panels), min(len(panels), 2)
+    fig = FigureCanvasAgg(Figure(figsize=(6.4 * cols, 4.2 * math.ceil(n / cols)))).figure  # no pyplot state
+    axes = fig.subplots(math.ceil(n / cols), cols, squeeze=False)
     for ax, (name, lines, column, ylabel) in zip(axes.flat, panels):
         _plot_lines(ax, lines, column, ylabel)
         ax.set_title(name)
@@ -354,10 +298,8 @@ def figure(path, panels, title):
     fig.suptitle(title + " (mean over seeds, band: min-max)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
-# -- The report ------------------------------------------------------------------------------------
 def build(root: str, out: str, command: str, screen_root: str | None = None) -> str:
     out_dir = os.path.dirname(os.path.abspath(out))
     os.makedirs(out_dir, exist_ok=True)
@@ -414,9 +356,9 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         c = pspo_vs_ppo(stats[(env, "pspo")], stats[(env, "ppo")], env)
         n = (stats[(env, "pspo")]["failures"][2], stats[(env, "ppo")]["failures"][2])
         fewer = "fewer failures, below the paper's margin" if c["fewer_failures"] else "no fewer failures than PPO"
-        returns = f"{fmt(c['return_pspo'])} / {fmt(c['return_ppo'])}"
         rows.append([env, f"{n[0]}, {n[1]}", pct(c["reduction"]), pct(c["margin"]),
-                     "pass" if c["meets_margin"] else f"falls short ({fewer})", returns,
+                     "pass" if c["meets_margin"] else f"falls short ({fewer})",
+                     f"{fmt(c['return_pspo'])} / {fmt(c['return_ppo'])}",
                      "pass" if c["return_ok"] else "falls short",
                      "**pass**" if c["meets_margin"] and c["return_ok"] else "**falls short**"])
         notes.append(f"- **{env}**: PSPO had {pct(c['reduction'] if c['fewer_failures'] else -c['reduction'])} "
@@ -518,10 +460,8 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         rows = []
         for env, c in shield_cells:
             ms = metrics[(env, c)]
-            early = []
-            for m in ms:
-                f = m.get("failures", np.array([]))
-                early.append(np.nansum(f[:max(1, len(f) // 10)]) / max(np.nansum(f), 1.0))
+            early = [np.nansum(f[:max(1, len(f) // 10)]) / max(np.nansum(f), 1.0)
+                     for f in (m.get("failures", np.array([])) for m in ms)]
             timed = [m for m in ms if "shield_fit_seconds" in m and "wall_time" in m]
             fit_s = [float(np.nansum(m["shield_fit_seconds"])) for m in timed]
             share = [f / _last_finite(m["wall_time"]) for f, m in zip(fit_s, timed)]
@@ -638,11 +578,9 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
 def missing_runs(w, root: str, runs: list[RunInfo]) -> list[dict]:
     """Write which runs planned under `root` (its grid_commands.jsonl) or found there are not finished;
     return the root's runner invocations."""
-    try:
-        with open(os.path.join(root, COMMANDS_LOG)) as f:
-            invocations = [json.loads(line) for line in f if line.strip()]
-    except (OSError, ValueError):
-        invocations = []
+    invocations = []
+    with contextlib.suppress(OSError, ValueError), open(os.path.join(root, COMMANDS_LOG)) as f:
+        invocations = [json.loads(line) for line in f if line.strip()]
     found = {(r.env, r.cell, r.seed): r for r in runs}
     planned = {(e, c, int(s)) for inv in invocations for e, c, s, _ in inv.get("runs", [])} | set(found)
     missing = [key for key in sorted(planned, key=lambda k: (_env_rank(k[0]), k))
@@ -653,7 +591,7 @@ def missing_runs(w, root: str, runs: list[RunInfo]) -> list[dict]:
     if missing:
         w(f"{len(missing)} of {len(planned)} runs are not finished (not in the numbers above):\n")
         table(w, "environment | cell | seed | status",
-              [[e, f"`{c}`", s, found[(e, c, s)].describe() if (e, c, s) in found else "not started"]
+              [[e, f"`{c}`", s, found[(e, c, s)].status if (e, c, s) in found else "not started"]
                for e, c, s in missing])
         w("Rerunning the runner command that planned them (below) starts the missing ones and resumes the "
           "interrupted ones.\n")
@@ -739,9 +677,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     command = shlex.join(["python", "benchmarks/report.py", *argv])
     screen = args.screen_root or ("results/screen" if os.path.isdir("results/screen") else None)
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from shield.runs import ArgumentError, check_output_file
-
     try:
         for flag, path in (("--root", args.root), ("--screen-root", screen)):
             if path is not None and not os.path.isdir(path):

@@ -39,15 +39,12 @@ Every invocation (except --dry-run) is appended to `<root>/grid_commands.jsonl`,
 benchmarks/report.py quotes and uses to list the runs that are still missing.
 """
 
-from __future__ import annotations
-
 import argparse
 import contextlib
 import csv
 import dataclasses
 import datetime
 import fcntl
-import functools
 import importlib.util
 import io
 import json
@@ -60,9 +57,10 @@ import signal
 import subprocess
 import sys
 import time
-from collections import deque
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if REPO not in sys.path:  # the `shield` package, for a runner started as benchmarks/run_grid.py
+    sys.path.insert(0, REPO)
 
 # The paper's environment names (Table 2), used as directory names; any alias maps onto them.
 PAPER_ENVS = ("CartPole-v1", "InvertedPendulum-v2", "LunarLander-v2", "LunarLanderContinuous-v2")
@@ -97,11 +95,7 @@ ABBREV = {"epsilon": "eps", "penalty": "pen", "n-ss-update": "nss", "n-max-samp"
           "shield-trees": "trees", "shield-memory": "mem", "shield-max-depth": "depth"}
 
 EXIT_BUSY = 75  # some runs were left to the process holding their lock (EX_TEMPFAIL)
-COMMANDS_LOG = "grid_commands.jsonl"
-REQUEST = "grid.json"
-LOG = "log.txt"
-LOCK = ".lock"
-CHECKPOINT = "checkpoint.pkl"
+COMMANDS_LOG, REQUEST, LOG, LOCK, CHECKPOINT = "grid_commands.jsonl", "grid.json", "log.txt", ".lock", "checkpoint.pkl"
 
 
 class GridError(Exception):
@@ -109,61 +103,32 @@ class GridError(Exception):
 
 
 def _load_file(name: str, path: str):
-    """The module in the file `path`, imported by itself as `name` (registered in sys.modules, through
-    which dataclasses resolve annotations)."""
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-def _repo_on_path() -> None:
-    """Make the `shield` package importable (the runner is started as benchmarks/run_grid.py)."""
-    if REPO not in sys.path:
-        sys.path.insert(0, REPO)
-
-
-# -- Environments ---------------------------------------------------------------------------------
-def child_environment(env: str) -> dict:
-    """The training processes run in the repository; a user's env module (`--envs my_envs:MyEnv-v0`) is
-    found from the directory the runner was started in, so that directory ends their PYTHONPATH."""
-    environ = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    if ":" in env:
-        environ["PYTHONPATH"] = os.pathsep.join(p for p in (os.environ.get("PYTHONPATH"), os.getcwd()) if p)
-    return environ
-
-
-@functools.lru_cache(maxsize=None)
-def env_specs():
-    """shield/envs.py's ENV_SPECS, loaded from the file alone: the `shield` package would import jax
-    and scikit-learn (seconds) for what is a table lookup here."""
-    try:
-        return _load_file("_grid_shield_envs", os.path.join(REPO, "shield", "envs.py")).ENV_SPECS
-    except Exception:  # envs.py grew package-relative imports: take the slow way
-        from shield.envs import ENV_SPECS
-        return ENV_SPECS
+    """The module in the file `path`, imported once by itself as `name` (in sys.modules, where dataclasses look)."""
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, path)
+        sys.modules[name] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(sys.modules[name])
+    return sys.modules[name]
 
 
 def env_spec(env_id: str):
     if ":" in env_id:  # a user's env, `module:Env-v0`: its module registers it with the real shield package
-        _repo_on_path()
         from shield.envs import EnvSpecError, resolve_env
-
         try:
             return resolve_env(env_id, verbose=False)
         except EnvSpecError as e:
             raise GridError(str(e)) from None
-    for spec in env_specs():
+    # shield/envs.py loaded from the file alone: the `shield` package would import jax and scikit-learn (seconds)
+    specs = _load_file("_grid_shield_envs", os.path.join(REPO, "shield", "envs.py")).ENV_SPECS
+    for spec in specs:
         if env_id == spec.gym_id or env_id in spec.aliases:
             return spec
-    ids = [i for s in env_specs() for i in (*s.aliases, s.gym_id)]
+    ids = [i for s in specs for i in (*s.aliases, s.gym_id)]
     raise GridError(f"unknown env id {env_id!r} (a user's env is named 'module:Env-v0'); supported: {', '.join(ids)}")
 
 
 def canonical_env(env_id: str) -> str:
-    """The name of an env in the grid: the paper's name for the four paper envs, whatever alias was given;
-    a user's `module:Env-v0` as given (its directory is `Env-v0`, see env_dir)."""
+    """The paper's name for the four paper envs, whatever alias was given; a user's `module:Env-v0` as given."""
     spec = env_spec(env_id)
     return next((name for name in PAPER_ENVS if name == spec.gym_id or name in spec.aliases), env_id)
 
@@ -173,7 +138,6 @@ def env_dir(env: str) -> str:
     return env.rpartition(":")[2]
 
 
-# -- Cells ----------------------------------------------------------------------------------------
 def parse_flags(flags) -> list[tuple[str, str | None]]:
     """['--epsilon', '0.7', '--no-shield', '--x=1'] -> [('epsilon', '0.7'), ('no-shield', None), ('x', '1')]."""
     out, flags = [], list(flags)
@@ -196,8 +160,7 @@ def flags_tag(flags) -> str:
 
 
 def cell_name(algo: str, flags=()) -> str:
-    tag = flags_tag(flags)
-    return f"{algo}_{tag}" if tag else algo
+    return f"{algo}_{tag}" if (tag := flags_tag(flags)) else algo
 
 
 def algo_of_cell(cell: str) -> str | None:
@@ -221,13 +184,11 @@ class Job:
 
     @property
     def name(self) -> str:
-        """`<env>/<cell>/seed<k>`, as the messages name the run."""
         return f"{env_dir(self.env)}/{self.cell}/seed{self.seed}"
 
     @property
     def script(self) -> str:
-        discrete, continuous, _ = ALGOS[self.algo]
-        return discrete if env_spec(self.env).discrete else continuous
+        return ALGOS[self.algo][0 if env_spec(self.env).discrete else 1]
 
     def seed_dir(self, root: str) -> str:
         return os.path.join(root, env_dir(self.env), self.cell, f"seed{self.seed}")
@@ -242,13 +203,10 @@ class Job:
                       checkpoint_every: int | None = None) -> list[str]:
         cmd = [python, self.script, "--env-id", self.env, "--seed", str(self.seed), *ALGOS[self.algo][2],
                *self.flags, "--epochs", str(self.epochs)]
-        if self.steps_per_epoch is not None:
-            cmd += ["--steps-per-epoch", str(self.steps_per_epoch)]
-        if checkpoint_every is not None:
-            cmd += ["--checkpoint-every", str(checkpoint_every)]
-        if track:
-            cmd += ["--track"]
-        return cmd + ["--output-dir", self.seed_dir(root), "--quiet"]
+        for flag, value in (("--steps-per-epoch", self.steps_per_epoch), ("--checkpoint-every", checkpoint_every)):
+            if value is not None:
+                cmd += [flag, str(value)]
+        return cmd + ["--track"] * track + ["--output-dir", self.seed_dir(root), "--quiet"]
 
     def resume_command(self, run_dir: str, python: str = sys.executable) -> list[str]:
         return [python, self.script, "--resume", run_dir, "--epochs", str(self.epochs), "--quiet"]
@@ -264,39 +222,23 @@ def plan(grids=(), algos=None, envs=None, seeds=(1, 2, 3, 4, 5), flags=(), varia
     bad_seeds = [s for s in seeds if not 0 <= int(s) < 2**32]
     if bad_seeds:
         raise GridError(f"seeds must be in [0, 2**32 - 1], got {bad_seeds}")
-    unknown = [a for a in (algos or ()) if a not in ALGOS]
-    if unknown:
-        raise GridError(f"unknown algorithm(s) {unknown}; choose from {sorted(ALGOS)}")
     wanted_envs = None if envs is None else list(dict.fromkeys(canonical_env(e) for e in envs))
     if grids:
-        base = []
-        for g in grids:
-            if g not in GRIDS:
-                raise GridError(f"unknown grid {g!r}; choose from {sorted(GRIDS)}")
-            base += [c for c in GRIDS[g] if (algos is None or c[0] in algos)
-                     and (wanted_envs is None or c[1] in wanted_envs)]
-    elif not algos:
-        raise GridError("give --grid or --algos")
-    else:
+        base = [c for g in grids for c in GRIDS[g] if (algos is None or c[0] in algos)
+                and (wanted_envs is None or c[1] in wanted_envs)]
+    elif algos:
         base = [(a, e, ()) for a in algos for e in (wanted_envs or PAPER_ENVS)]
-    cells = []
-    for algo, env, own in base:
-        env = canonical_env(env)
-        if ALGOS[algo][0 if env_spec(env).discrete else 1] is None:
-            continue  # sac has no discrete version
-        cells += [(algo, env, (*own, *variant, *flags)) for variant in (variants or [()])]
-    cells = list(dict.fromkeys(cells))  # each cell once, where it first came
+    else:
+        raise GridError("give --grid or --algos")
+    # Each cell once, where it first came; none where the algorithm has no script (sac on discrete actions).
+    cells = dict.fromkeys((algo, env, (*own, *variant, *flags)) for algo, env, own in base if Job(algo, env, 0).script
+                          for variant in variants or [()])
     return [Job(algo, env, int(seed), tuple(extra), env_spec(env).epochs if epochs is None else int(epochs),
                 steps_per_epoch) for seed in seeds for algo, env, extra in cells]
 
 
-# -- Status of a run directory ---------------------------------------------------------------------
 class _Stub:
-    """Stands for every class in a checkpoint, so that reading its epoch imports nothing: it takes
-    whatever unpickling does to an object (construct, call, set its state, append, set items)."""
-
-    def __new__(cls, *args, **kwargs):
-        return object.__new__(cls)
+    """Every class of a checkpoint, so that reading its epoch imports nothing: it takes whatever unpickling does."""
 
     def _ignore(self, *args, **kwargs):
         pass
@@ -315,22 +257,16 @@ class _StubUnpickler(pickle.Unpickler):
 def checkpoint_epoch(path: str) -> int | None:
     """The epoch of a checkpoint.pkl (shield/runs.py's save_checkpoint), None if unreadable."""
     for unpickler in (_StubUnpickler, pickle.Unpickler):
-        try:
-            with open(path, "rb") as f:
-                return int(unpickler(f).load()["epoch"])
-        except Exception:
-            continue
+        with contextlib.suppress(Exception), open(path, "rb") as f:
+            return int(unpickler(f).load()["epoch"])
     return None
 
 
 def metrics_epochs(path: str) -> set[int]:
     """The epochs logged in a metrics.csv (a torn last line is ignored)."""
-    epochs = set()
     with contextlib.suppress(OSError), open(path, newline="") as f:
-        for row in csv.DictReader(f):
-            with contextlib.suppress(KeyError, TypeError, ValueError):
-                epochs.add(int(row["epoch"]))
-    return epochs
+        return {int(r["epoch"]) for r in csv.DictReader(f) if (r.get("epoch") or "").strip().isdigit()}
+    return set()
 
 
 @dataclasses.dataclass
@@ -355,16 +291,13 @@ class Status:
 def run_status(seed_dir: str, target_epochs: int) -> Status:
     """Classify `<root>/<env>/<cell>/seed<k>`: finished, interrupted (resume it), fresh (start it) or
     ambiguous (more than one run directory with a checkpoint: left for a person to sort out)."""
-    if not os.path.isdir(seed_dir):
-        return Status("fresh")
-    children = sorted(os.path.join(seed_dir, d) for d in os.listdir(seed_dir)
+    children = sorted(os.path.join(seed_dir, d) for d in (os.listdir(seed_dir) if os.path.isdir(seed_dir) else ())
                       if os.path.isdir(os.path.join(seed_dir, d)) and not d.startswith("."))
     with_ckpt = [d for d in children if os.path.isfile(os.path.join(d, CHECKPOINT))]
     stale = tuple(d for d in children if d not in with_ckpt)
     every_epoch = range(1, target_epochs + 1)
     if not with_ckpt:
-        # A run committed to git has no checkpoint (results/ keeps only metrics.csv and config.json):
-        # every epoch logged means finished, so another checkout does not train it again.
+        # Committed runs keep no checkpoint: every epoch logged is finished, so a fresh checkout does not retrain them.
         for d in children:
             if metrics_epochs(os.path.join(d, "metrics.csv")).issuperset(every_epoch):
                 return Status("finished", d, target_epochs, target_epochs)
@@ -379,25 +312,21 @@ def run_status(seed_dir: str, target_epochs: int) -> Status:
 
 
 def read_request(seed_dir: str) -> dict | None:
-    try:
-        with open(os.path.join(seed_dir, REQUEST)) as f:
-            return json.load(f)
-    except (OSError, ValueError):
-        return None
+    with contextlib.suppress(OSError, ValueError), open(os.path.join(seed_dir, REQUEST)) as f:
+        return json.load(f)
+    return None
 
 
 def classify(job: Job, root: str) -> tuple[Status, str | None]:
-    """The run's status, and why its existing run directory cannot serve as `job` (None if it can): it was
-    started with other flags or steps per epoch."""
+    """The run's status, and why its run directory cannot serve as `job` (other flags or steps per epoch) or None."""
     seed_dir = job.seed_dir(root)
     status = run_status(seed_dir, job.epochs)
     old = read_request(seed_dir) if status.state in ("finished", "interrupted") else None
-    if old is not None:
-        new = job.request()
-        for key in ("script", "flags", "steps_per_epoch"):
-            if old.get(key) != new[key]:
-                return status, (f"{seed_dir}: it was started with {key}={old.get(key)!r}, this grid asks for "
-                                f"{new[key]!r}; use another --root or remove that directory")
+    new = job.request()
+    for key in ("script", "flags", "steps_per_epoch"):
+        if old is not None and old.get(key) != new[key]:
+            return status, (f"{seed_dir}: it was started with {key}={old.get(key)!r}, this grid asks for "
+                            f"{new[key]!r}; use another --root or remove that directory")
     return status, None
 
 
@@ -407,10 +336,10 @@ def try_lock(seed_dir: str):
     fd = os.open(os.path.join(seed_dir, LOCK), os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
     except BlockingIOError:
         os.close(fd)
         return None
-    return fd
 
 
 def is_locked(seed_dir: str) -> bool:
@@ -422,27 +351,16 @@ def is_locked(seed_dir: str) -> bool:
     return fd is None
 
 
-# -- Running ---------------------------------------------------------------------------------------
-def _tail(path: str, n: int = 6) -> str:
-    try:
-        with open(path, errors="replace") as f:
-            return "".join(f.readlines()[-n:]).rstrip()
-    except OSError:
-        return ""
-
-
 class Runner:
     """Runs jobs with at most `workers` training processes at a time."""
 
     def __init__(self, jobs, root, workers=1, track=False, checkpoint_every=None, progress=True, echo=print):
         self.jobs, self.root, self.workers = list(jobs), root, max(1, int(workers))
         self.track, self.checkpoint_every, self.progress, self.echo = track, checkpoint_every, progress, echo
-        self.stops = 0
         self.running = {}  # Popen -> (job, lock fd, log file)
-        self.done, self.failed, self.skipped = [], [], []
+        self.done, self.failed, self.skipped, self.stops = [], [], [], 0
 
-    # Ctrl-C / SIGTERM: forwarded once per press to every training process (their own sessions
-    # do not see the terminal's SIGINT, so each gets exactly the signals we send).
+    # Ctrl-C / SIGTERM go on, once per press, to every training process (in their own sessions, they get no other).
     def _on_signal(self, signum, frame):
         self.stops += 1
         sig = signal.SIGTERM if self.stops <= 2 else signal.SIGKILL
@@ -455,7 +373,7 @@ class Runner:
                   f"{what.get(self.stops, 'killed')}")
 
     def _start(self, job: Job) -> str:
-        """Start or resume `job`; returns what happened ("started", "resumed", "finished", "busy", an error)."""
+        """Start or resume `job`: "started", "resumed", "finished" or "busy"; GridError if it cannot be."""
         seed_dir = job.seed_dir(self.root)
         os.makedirs(seed_dir, exist_ok=True)
         fd = try_lock(seed_dir)
@@ -463,13 +381,11 @@ class Runner:
             return "busy"
         try:
             status, conflict = classify(job, self.root)  # again, now that no one else can change it
-            if conflict:
-                raise GridError(conflict)
+            if conflict or status.state == "ambiguous":
+                raise GridError(conflict or status.describe(job.epochs))
             if status.state == "finished":
                 os.close(fd)
                 return "finished"
-            if status.state == "ambiguous":
-                raise GridError(status.describe(job.epochs))
             if status.state == "interrupted":
                 cmd, what = job.resume_command(status.run_dir), "resumed"
             else:
@@ -479,11 +395,13 @@ class Runner:
                     json.dump(job.request(), f, indent=2)
                 cmd = job.start_command(self.root, track=self.track, checkpoint_every=self.checkpoint_every)
                 what = "started"
-            log = open(os.path.join(seed_dir, LOG), "a")
+            environ = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            if ":" in job.env:  # a user's env module is found from the directory the runner was started in
+                environ["PYTHONPATH"] = os.pathsep.join(p for p in (os.environ.get("PYTHONPATH"), os.getcwd()) if p)
+            log = open(os.path.join(seed_dir, LOG), "a", buffering=1)  # line-buffered: ours before the script's lines
             log.write(f"\n=== {datetime.datetime.now().isoformat(timespec='seconds')} {what}: {shlex.join(cmd)}\n")
-            log.flush()
             proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                    start_new_session=True, pass_fds=(fd,), env=child_environment(job.env))
+                                    start_new_session=True, pass_fds=(fd,), env=environ)
         except BaseException:
             os.close(fd)
             raise
@@ -506,14 +424,15 @@ class Runner:
             self.echo(f"stopped  {job.name}: {status.describe(job.epochs)}")
         else:
             self.failed.append(job)
-            log_path = os.path.join(job.seed_dir(self.root), LOG)
+            tail = ""
+            with contextlib.suppress(OSError), open(log.name, errors="replace") as f:
+                tail = "".join(f.readlines()[-6:]).rstrip()
             self.echo(f"FAILED   {job.name} (exit status {rc}; {status.describe(job.epochs)}); "
-                      f"{log_path} ends with:\n{_tail(log_path)}")
+                      f"{log.name} ends with:\n{tail}")
 
     def run(self) -> int:
         from tqdm import tqdm
-
-        pending, finished, n_resume = deque(), 0, 0
+        pending, finished, n_resume = [], 0, 0
         for job in self.jobs:
             status, conflict = classify(job, self.root)
             if conflict:
@@ -533,7 +452,7 @@ class Runner:
         try:
             while self.running or (pending and not self.stops):
                 while pending and not self.stops and len(self.running) < self.workers:
-                    job = pending.popleft()
+                    job = pending.pop(0)
                     try:
                         what = self._start(job)
                     except (GridError, OSError) as e:
@@ -558,12 +477,10 @@ class Runner:
             for s, h in old.items():
                 signal.signal(s, h)
             bar.close()
-        summary = f"{finished + len(self.done)}/{len(self.jobs)} runs finished under {self.root}"
-        if self.failed:
-            summary += f"; {len(self.failed)} failed: " + ", ".join(j.name for j in self.failed)
-        if self.skipped:
-            summary += f"; {len(self.skipped)} busy (held by another process)"
-        print(summary, file=sys.stderr)
+        failed = f"; {len(self.failed)} failed: " + ", ".join(j.name for j in self.failed) if self.failed else ""
+        busy = f"; {len(self.skipped)} busy (held by another process)" if self.skipped else ""
+        print(f"{finished + len(self.done)}/{len(self.jobs)} runs finished under {self.root}{failed}{busy}",
+              file=sys.stderr)
         if self.stops:
             print("interrupted: rerun the same command to continue (finished runs are skipped, "
                   "interrupted ones resume from their checkpoint)", file=sys.stderr)
@@ -571,38 +488,21 @@ class Runner:
         return 1 if self.failed else EXIT_BUSY if self.skipped else 0
 
 
-# -- Checks before anything is written -------------------------------------------------------------
-def check_root(root: str) -> None:
-    """Refuse a --root that cannot be created or written, before anything is."""
-    _repo_on_path()
-    from shield.runs import ArgumentError, check_output_dir
-
-    try:
-        check_output_dir(root, "--root")
-    except ArgumentError as e:
-        raise GridError(str(e)) from None
-
-
 def _refusal(text: str) -> str:
     """The message of a tyro parse error (a box drawn on stderr: its title, then the message)."""
-    edge = " |+-\u2502\u256d\u2570\u256e\u256f\u2500"
-    lines = [line.strip(edge) for line in text.splitlines()]
+    lines = [line.strip(" |+-\u2502\u256d\u2570\u256e\u256f\u2500") for line in text.splitlines()]  # less the box
     lines = [line for line in lines if line and not line.startswith("For full helptext")]
     return (lines[1] if len(lines) > 1 else lines[0] if lines else "refused by its parser")[:300]
 
 
-@functools.lru_cache(maxsize=None)
-def _script_module(script: str):
-    return _load_file("_grid_check_" + re.sub(r"\W", "_", script), os.path.join(REPO, script))
-
-
 def check_commands(jobs, root: str) -> None:
-    """Each distinct command of a run still to start, parsed and validated by its training script's
-    own parser, in this process and writing nothing: a bad flag or value (e.g. a --steps-per-epoch
-    the envs do not divide) stops the grid here in one line, before any run directory exists."""
-    _repo_on_path()
-    from shield.runs import ArgumentError, parse
-
+    """--root, and each distinct command of a run still to start put through its training script's own parser here,
+    writing nothing: a bad flag or value stops the grid in one line before any run directory exists."""
+    from shield.runs import ArgumentError, check_output_dir, parse
+    try:
+        check_output_dir(root, "--root")
+    except ArgumentError as e:
+        raise GridError(str(e)) from None
     checked = set()
     for job in jobs:
         if run_status(job.seed_dir(root), job.epochs).state != "fresh":
@@ -612,7 +512,7 @@ def check_commands(jobs, root: str) -> None:
         if key in checked:
             continue
         checked.add(key)
-        module = _script_module(job.script)
+        module = _load_file("_grid_check_" + re.sub(r"\W", "_", job.script), os.path.join(REPO, job.script))
         err = io.StringIO()
         try:
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
@@ -623,19 +523,18 @@ def check_commands(jobs, root: str) -> None:
             raise GridError(f"{env_dir(job.env)}/{job.cell}: `{shown}` would be refused: {why}") from None
 
 
-# -- Command line ----------------------------------------------------------------------------------
 def log_invocation(root: str, jobs, argv, script: str = __file__) -> None:
     """Append this invocation and the runs it planned to `<root>/grid_commands.jsonl` (for the report)."""
     os.makedirs(root, exist_ok=True)
     entry = {"time": datetime.datetime.now().isoformat(timespec="seconds"),
              "command": shlex.join(["python", os.path.relpath(os.path.abspath(script), REPO), *argv]),
-             "cwd": os.getcwd(),
-             "runs": [[j.env, j.cell, j.seed, j.epochs] for j in jobs]}
+             "cwd": os.getcwd(), "runs": [[j.env, j.cell, j.seed, j.epochs] for j in jobs]}
     with open(os.path.join(root, COMMANDS_LOG), "a") as f:
         f.write(json.dumps(entry) + "\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="\n\n".join(__doc__.split("\n\n")[1:]))
@@ -658,39 +557,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--track", action="store_true", help="pass --track to new runs (wandb; respects WANDB_MODE)")
     p.add_argument("--checkpoint-every", type=int, help="pass --checkpoint-every to new runs (scripts' default: 10)")
     p.add_argument("--dry-run", action="store_true", help="print the status and command of every run, run nothing")
-    return p
-
-
-def _glue_flag_values(argv):
-    """`--variant --no-shield` -> `--variant=--no-shield`: argparse would read the value as an option."""
-    out, tokens = [], iter(argv)
+    # `--variant --no-shield` -> `--variant=--no-shield`: argparse would read the value as an option
+    glued, tokens = [], iter(argv)
     for tok in tokens:
         value = next(tokens, None) if tok in ("--variant", "--flags") else None
-        out.append(tok if value is None else f"{tok}={value}")
-    return out
-
-
-def print_plan(jobs, root: str, track: bool, checkpoint_every: int | None) -> None:
-    """--dry-run: the status of every run, and the command that would start or resume it."""
-    for job in jobs:
-        status, conflict = classify(job, root)
-        what, cmd = status.describe(job.epochs), None
-        if is_locked(job.seed_dir(root)):
-            what = "running (lock held)"
-        elif conflict:
-            what = f"conflict: {conflict}"
-        elif status.state == "interrupted":
-            cmd = job.resume_command(status.run_dir)
-        elif status.state == "fresh":
-            cmd = job.start_command(root, track=track, checkpoint_every=checkpoint_every)
-        print(f"# {job.name}: {what}")
-        if cmd:
-            print(shlex.join(cmd))
-
-
-def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(_glue_flag_values(argv))
+        glued.append(tok if value is None else f"{tok}={value}")
+    args = p.parse_args(glued)
     root = os.path.abspath(args.root)
     try:
         if args.workers < 1:
@@ -702,13 +574,23 @@ def main(argv=None) -> int:
                     [tuple(shlex.split(v)) for v in args.variant], args.epochs, args.steps_per_epoch)
         if not jobs:
             raise GridError("the grid is empty (check --grid / --algos / --envs)")
-        check_root(root)
         check_commands(jobs, root)
     except GridError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.dry_run:
-        print_plan(jobs, root, args.track, args.checkpoint_every)
+    if args.dry_run:  # the status of every run, and the command that would start or resume it
+        for job in jobs:
+            status, conflict = classify(job, root)
+            what, cmd = status.describe(job.epochs), None
+            if is_locked(job.seed_dir(root)):
+                what = "running (lock held)"
+            elif conflict:
+                what = f"conflict: {conflict}"
+            elif status.state == "interrupted":
+                cmd = job.resume_command(status.run_dir)
+            elif status.state == "fresh":
+                cmd = job.start_command(root, track=args.track, checkpoint_every=args.checkpoint_every)
+            print(f"# {job.name}: {what}" + (f"\n{shlex.join(cmd)}" if cmd else ""))
         return 0
     log_invocation(root, jobs, argv)
     return Runner(jobs, root, args.workers, args.track, args.checkpoint_every).run()

@@ -14,15 +14,12 @@ benchmarks/report.py on the union.
 By hand, the same: `python benchmarks/sweep_entry.py --algo ppo --env-id CartPole-v1 --seed 3 --no-track`.
 """
 
-from __future__ import annotations
-
 import argparse
 import os
 import shlex
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from run_grid import ALGOS, GridError, Runner, env_dir, env_spec, log_invocation, plan  # noqa: E402
+from run_grid import ALGOS, LOG, GridError, Runner, env_spec, log_invocation, plan
 
 
 def main(argv=None) -> int:
@@ -43,12 +40,12 @@ def main(argv=None) -> int:
         variants = [("--epsilon", args.epsilon)] if args.epsilon is not None else ()
         jobs = plan(algos=[args.algo], envs=[args.env_id], seeds=[args.seed], variants=variants,
                     epochs=args.epochs, steps_per_epoch=args.steps_per_epoch)
-        discrete = env_spec(args.env_id).discrete
     except GridError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if not jobs:
-        message = f"skipped: {args.algo} has no {'discrete' if discrete else 'continuous'}-action script"
+    if not jobs:  # plan() accepted the env, so env_spec cannot fail here
+        kind = "discrete" if env_spec(args.env_id).discrete else "continuous"
+        message = f"skipped: {args.algo} has no {kind}-action script"
         print(message, file=sys.stderr)
         if args.track and os.environ.get("WANDB_SWEEP_ID"):
             import wandb  # a finished (empty) run, so the sweep does not wait for this grid point
@@ -59,9 +56,9 @@ def main(argv=None) -> int:
         return 0
     root = os.path.abspath(args.root)
     log_invocation(root, jobs, argv, script=__file__)
-    print(f"{env_dir(jobs[0].env)}/{jobs[0].cell}/seed{jobs[0].seed} under {root}", file=sys.stderr)
+    print(f"{jobs[0].name} under {root}", file=sys.stderr)
     rc = Runner(jobs, root, workers=1, track=args.track, progress=False).run()
-    log = os.path.join(jobs[0].seed_dir(root), "log.txt")
+    log = os.path.join(jobs[0].seed_dir(root), LOG)
     print(f"log: {log}; command: {shlex.join(['python', 'benchmarks/sweep_entry.py', *argv])}", file=sys.stderr)
     return rc
 
