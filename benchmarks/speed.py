@@ -184,6 +184,8 @@ def variants(spec) -> list[tuple[str, str, tuple[str, ...]]]:
             *([shielded("pspo_eps")] if eps else []),
             # The same active shield with a smaller safe reservoir (a semantic change: another forest).
             shielded("pspo_mem", "--shield-memory", str(SMALL_MEMORY)),
+            # ... and fitted in the background, in force at the next refit or the epoch's end (another change)
+            shielded("pspo_mem_bg", "--shield-memory", str(SMALL_MEMORY), "--shield-fit", "background"),
             ("shield_only", "shield only (--no-aux)", ("--no-aux",)),
             ("ppo", "PPO ablation / BASE1 (--no-shield --no-aux)", ("--no-shield", "--no-aux"))]
 
@@ -605,7 +607,7 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
     ratio_rows, sps_rows, collect_rows = [], [], []  # each kind for every env, then the next kind
     for env, r in ctx["envs"].items():
         ppo_run, lim = r["runs"].get("ppo", {}), r["limit"]["sps"]
-        ppo, mem = ppo_run.get("sps"), r["runs"].get("pspo_mem", {}).get("sps")
+        ppo = ppo_run.get("sps")
         if r["gym_id"].startswith("CartPole"):
             bound = free_policy_bound(lim, ppo_run.get("update_s"), ppo_run.get("steps_per_epoch"))
             why = (f"with free action selection at most {fmt(bound)}: the epoch's env steps at the random-action "
@@ -614,6 +616,7 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
                              meets(ppo, TARGET_CARTPOLE_PPO_SPS), why))
         target = TARGET_PSPO_SPS.get(r["gym_id"].split("-")[0])
         labels = {key: label for key, label, _ in r["variants"]}
+        flags = {key: f for key, _, f in r["variants"]}
         # The PSPO runs judged: the defaults, and --epsilon where they never block (then the active shield).
         for key in [key for key in ("pspo", "pspo_eps") if key in r["runs"]]:
             run, label, gap = r["runs"][key], labels[key], pspo_gap(r, key)
@@ -622,8 +625,11 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
             if ratio is not None and ratio < TARGET_PSPO_OVER_PPO:
                 if run.get("sps_no_fit"):
                     note += f" (refits taken out: {fmt(run['sps_no_fit'] / ppo, '.0%')})"
-                if mem and key == ("pspo_eps" if "pspo_eps" in r["runs"] else "pspo"):
-                    note += f" (with --shield-memory {SMALL_MEMORY}: {fmt(mem / ppo, '.0%')})"
+                for fast in ("pspo_mem", "pspo_mem_bg"):  # the same active shield with the faster options
+                    fast_sps = r["runs"].get(fast, {}).get("sps")
+                    if fast_sps and key == ("pspo_eps" if "pspo_eps" in r["runs"] else "pspo"):
+                        extra = flags[fast][len(flags.get("pspo_eps", ())):]  # without the shared --epsilon
+                        note += f" (with {' '.join(extra)}: {fmt(fast_sps / ppo, '.0%')})"
             ratio_rows.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
                                f"{fmt(run.get('sps'))} / {fmt(ppo)} = {fmt(ratio, '.0%')}{note}",
                                meets(ratio, TARGET_PSPO_OVER_PPO), gap))
