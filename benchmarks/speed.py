@@ -46,6 +46,7 @@ PAPER_ENVS = ("CartPole-v1", "LunarLander-v2", "InvertedPendulum-v2", "LunarLand
 WARMUP_EPOCHS = 1
 EXTRA_EPSILON = 0.85  # the shielded variants' epsilon where the Table 1 one (1.0) never blocks
 SMALL_MEMORY = 5000  # PSPO with this --shield-memory (safe reservoir) measured beside the defaults
+FAST_FLAGS = ("--shield-memory", str(SMALL_MEMORY), "--shield-fit", "background")  # ... and fitted beside collection
 COMMON_FLAGS = ("--eval-every", "0", "--quiet", "--checkpoint-every", "0")
 SCRIPT = {True: "pspo_discrete.py", False: "pspo_continuous.py"}  # by EnvSpec.discrete
 
@@ -185,7 +186,7 @@ def variants(spec) -> list[tuple[str, str, tuple[str, ...]]]:
             # The same active shield with a smaller safe reservoir (a semantic change: another forest).
             shielded("pspo_mem", "--shield-memory", str(SMALL_MEMORY)),
             # ... and fitted in the background, in force at the next refit or the epoch's end (another change)
-            shielded("pspo_mem_bg", "--shield-memory", str(SMALL_MEMORY), "--shield-fit", "background"),
+            shielded("pspo_mem_bg", *FAST_FLAGS),
             ("shield_only", "shield only (--no-aux)", ("--no-aux",)),
             ("ppo", "PPO ablation / BASE1 (--no-shield --no-aux)", ("--no-shield", "--no-aux"))]
 
@@ -325,7 +326,7 @@ def run_fit_share(d: str) -> dict:
             spec = None
         if spec:  # shield settings other than the script's defaults change what a fit costs
             defaults = script_defaults(SCRIPT[spec.discrete])
-            flags += [f"--{name.replace('_', '-')} {config[name]}" for name in ("shield_memory", "shield_trees")
+            flags += [f"--{name.replace('_', '-')} {config[name]}" for name in ("shield_memory", "shield_trees", "shield_fit")
                       if name in config and config[name] != getattr(defaults, name)]
         budget = spec.epochs if spec else None
         fit, wall = column_sum(rows, "shield_fit_seconds"), float(rows[-1]["wall_time"])
@@ -341,13 +342,13 @@ def run_fit_share(d: str) -> dict:
 
 def table2_runs(env_specs, timeout: float, keep_dir: str | None = None) -> list[dict]:
     """The fit share of whole runs, one at a time: PSPO's defaults (Table 2 budget, seed 1) on each env whose
-    Table 1 epsilon lets the shield block, and the README's user command (USER_EPSILON)."""
+    Table 1 epsilon lets the shield block, and the README's user command (USER_EPSILON); each also with FAST_FLAGS."""
     out = []
-    for env, spec in env_specs:
+    for (env, spec), fast in ((e, f) for e in env_specs for f in ((), FAST_FLAGS)):
         extra = ("--epsilon", str(USER_EPSILON[spec.gym_id])) if spec.gym_id in USER_EPSILON else ()
         if spec.epsilon >= 1.0 and not extra:
             continue  # the shield never blocks, the scripts never refit
-        args = [SCRIPT[spec.discrete], "--env-id", env, *extra, "--seed", "1", "--quiet"]
+        args = [SCRIPT[spec.discrete], "--env-id", env, *extra, *fast, "--seed", "1", "--quiet"]
         shown = shlex.join(["python", *args])
         log(f"{env}: whole Table 2 run for the fit share: {shown}")
         rc, err, _, shares = train(args, timeout, keep_dir, "table2", fit_share)
@@ -661,8 +662,9 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
         if with_fits:
             per_fit = sum(sh["fit_s"] for sh in with_fits) / sum(sh["fits"] for sh in with_fits)
             why = (f"{median(sh['fits'] for sh in with_fits):.0f} fits a run (median), {per_fit:.2f} s each: "
-                   "sklearn's fit of the whole memory, every N_ss_update episodes while failures arrive; only a "
-                   "smaller memory, fewer trees or fewer refits make it cheaper, and each changes the forest")
+                   "sklearn's fit of the whole memory, every N_ss_update episodes while failures arrive; a smaller "
+                   "memory, fewer trees, fewer refits or a fit beside collection make it cheaper, and each changes "
+                   f"the forest or when it takes effect (the runs with {' '.join(FAST_FLAGS)})")
         what = f"{env} ({flags})" if flags else env
         out.append((f"{what}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the run's wall time",
                     f"median {median(vals):.1%}, {min(vals):.1%}-{max(vals):.1%} over {len(vals)} run(s){note}",

@@ -108,16 +108,21 @@ def test_table2_runs_run_only_envs_whose_shield_blocks_and_label_rows_with_the_c
     monkeypatch.setattr(speed.subprocess, "run", fake_run)
     specs = [(env, resolve_env(env, verbose=False)) for env in ("CartPole-v1", "InvertedPendulum-v2")]
     shares = speed.table2_runs(specs, timeout=10)
-    assert len(calls) == 1 and calls[0][1:4] == ["pspo_continuous.py", "--env-id", "InvertedPendulum-v2"]
-    (share,) = shares
+    # CartPole's epsilon 1 never blocks: only InvertedPendulum, with its defaults and with the fast options.
+    assert [c[1:4] for c in calls] == [["pspo_continuous.py", "--env-id", "InvertedPendulum-v2"]] * 2
+    assert [c[4:8] for c in calls] == [["--seed", "1", "--quiet", "--output-dir"],
+                                       ["--shield-memory", "5000", "--shield-fit", "background"]]
+    share, fast = shares
     assert share["path"] == "`python pspo_continuous.py --env-id InvertedPendulum-v2 --seed 1 --quiet` (this benchmark)"
+    assert fast["path"] == ("`python pspo_continuous.py --env-id InvertedPendulum-v2 --shield-memory 5000 "
+                            "--shield-fit background --seed 1 --quiet` (this benchmark)")
     assert share["table2"] and share["fits"] == 9 and share["made_here"]
     np.testing.assert_allclose(share["share"], 0.1)
 
     monkeypatch.setattr(speed.subprocess, "run",
                         lambda cmd, **kw: type("R", (), {"returncode": 2, "stdout": "", "stderr": "error: bad\n"})())
-    (failed,) = speed.table2_runs(specs, timeout=10)
-    assert failed["error"] == "rc=2; error: bad"
+    failed = speed.table2_runs(specs, timeout=10)
+    assert [f["error"] for f in failed] == ["rc=2; error: bad"] * 2
 
 
 def test_issue17_targets_take_medians_and_ratios_of_the_measured_seconds():
