@@ -402,12 +402,14 @@ def vs_others(venv: str, repeats: int, timeout: float) -> dict:
             open(stamp, "w").write(" ".join(OTHERS_PINS))
     except (OSError, subprocess.CalledProcessError) as e:
         return {"error": f"could not build {venv}: {e}"}
-    times, env = {"ours": [], **{name: [] for name, _ in OTHERS}}, {**os.environ, "OMP_NUM_THREADS": "1"}
+    times = {"ours": [], "ours_fast": [], **{name: [] for name, _ in OTHERS}}
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     parts = []  # of each of our runs: its refit and compile seconds, and its own clock (first to last epoch)
     with tempfile.TemporaryDirectory(prefix="pspo_100k_") as tmp:
         for i in range(repeats):
             out_dir = os.path.join(tmp, str(i))
-            runs = [("ours", [sys.executable, *OURS_100K, "--output-dir", out_dir])]
+            runs = [("ours", [sys.executable, *OURS_100K, "--output-dir", out_dir]),
+                    ("ours_fast", [sys.executable, *OURS_100K, *FAST_FLAGS, "--output-dir", out_dir + "_fast"])]
             runs += [(name, [python, "-c", OTHERS_LEARN, module]) for name, module in OTHERS]
             for name, cmd in runs:
                 rc, _, err, seconds = run(cmd, timeout, env=env)
@@ -558,7 +560,8 @@ def build_report(ctx: dict) -> str:
             t = o["times"]
             L.append(f"- 100k CartPole-v1 steps, process wall seconds, alternated {len(t['ours'])} times: "
                      f"`python {shlex.join(OURS_100K)}` (the shield active) median {median(t['ours']):.1f} s "
-                     f"({joined(t['ours'], '.1f')})" + "".join(
+                     f"({joined(t['ours'], '.1f')}), with `{' '.join(FAST_FLAGS)}` median {median(t['ours_fast']):.1f} s "
+                     f"({joined(t['ours_fast'], '.1f')})" + "".join(
                          f"; {name} with its default hyperparameters on `make_vec_env('CartPole-v1', n_envs=4)` "
                          f"median {median(t[name]):.1f} s ({joined(t[name], '.1f')})" for name, _ in OTHERS))
             L.append(f"  (their own virtual environment: {' '.join(o['pins'])}; OMP_NUM_THREADS=1)")
@@ -684,7 +687,9 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
         ours, theirs = median(o["times"]["ours"]), median(o["times"][name])
         fit, comp, clock = o["parts"]
         out.append((f"100k shielded CartPole steps >= {TARGET_VS_OTHERS:.0f}x faster than {name} (process wall)",
-                    f"{theirs:.1f} / {ours:.1f} s = {theirs / ours:.1f}x", theirs / ours >= TARGET_VS_OTHERS,
+                    f"{theirs:.1f} / {ours:.1f} s = {theirs / ours:.1f}x" + (
+                        f" (with {' '.join(FAST_FLAGS)}: {theirs / median(o['times']['ours_fast']):.1f}x)"
+                        if o["times"].get("ours_fast") else ""), theirs / ours >= TARGET_VS_OTHERS,
                     f"of our {ours:.1f} s (medians): refits {fit:.1f} s, compiles {comp:.1f} s, imports and set-up "
                     f"before the first epoch {ours - clock:.1f} s, the rest training"))
     for env, r in ctx["envs"].items():

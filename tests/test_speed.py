@@ -127,16 +127,18 @@ def test_table2_runs_run_only_envs_whose_shield_blocks_and_label_rows_with_the_c
 
 def test_issue17_targets_take_medians_and_ratios_of_the_measured_seconds():
     ctx = {"envs": {}, "shares": [], "first_step": [(("pspo_discrete.py", "--epsilon", "0.6"), [2.4, 1.5, 1.9])],
-           "others": {"times": {"ours": [13.0, 12.0, 14.0], "Stable-Baselines3 PPO": [50.0, 49.0, 60.0],
+           "others": {"times": {"ours": [13.0, 12.0, 14.0], "ours_fast": [10.0, 12.5, 11.0],
+                                "Stable-Baselines3 PPO": [50.0, 49.0, 60.0],
                                 "SBX PPO": [30.0, 31.0, 32.0]}, "pins": speed.OTHERS_PINS,
                       "parts": [4.0, 1.5, 11.0]}}
     rows = {name: (measured, ok) for name, measured, ok, _ in speed.targets(ctx)}
     first = rows["`python pspo_discrete.py --epsilon 0.6`: process start to the first env step <= 2 s (warm compilation cache)"]
     assert first == ("1.90 s", True)  # the median of 2.4, 1.5, 1.9
-    # medians 50 / 13 = 3.8x and 31 / 13 = 2.4x: both short of 4x
+    # medians 50 / 13 = 3.8x and 31 / 13 = 2.4x: both short of 4x (the fast options, median 11: 4.5x and 2.8x)
     assert rows["100k shielded CartPole steps >= 4x faster than Stable-Baselines3 PPO (process wall)"] == \
-        ("50.0 / 13.0 s = 3.8x", False)
-    assert rows["100k shielded CartPole steps >= 4x faster than SBX PPO (process wall)"] == ("31.0 / 13.0 s = 2.4x", False)
+        ("50.0 / 13.0 s = 3.8x (with --shield-memory 5000 --shield-fit background: 4.5x)", False)
+    assert rows["100k shielded CartPole steps >= 4x faster than SBX PPO (process wall)"] == \
+        ("31.0 / 13.0 s = 2.4x (with --shield-memory 5000 --shield-fit background: 2.8x)", False)
     why = {name: w for name, _, _, w in speed.targets(ctx)}["100k shielded CartPole steps >= 4x faster than SBX PPO (process wall)"]
     assert why == ("of our 13.0 s (medians): refits 4.0 s, compiles 1.5 s, imports and set-up before the first epoch "
                    "2.0 s, the rest training")
@@ -144,3 +146,4 @@ def test_issue17_targets_take_medians_and_ratios_of_the_measured_seconds():
                                  "load_before": "0", "load_after": "0", "versions": {}, "measured": 1, "fit_repeats": 1,
                                  "defaults": {}, "total_s": 1.0})
     assert "## 6. Start-up, and what users pick instead" in report and "median 1.90 s (2.40, 1.50, 1.90)" in report
+    assert "with `--shield-memory 5000 --shield-fit background` median 11.0 s (10.0, 12.5, 11.0)" in report
