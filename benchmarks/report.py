@@ -440,7 +440,8 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
           "PPO; with 5 seeds each, |t| above about 2.3 is unlikely to be seed noise alone (two-sided 5%, ~8 degrees of "
           "freedom). `shield_only` = `--no-aux` (the shield blocks, no aux phase), `aux_only` = `--no-shield` (nothing "
           "is blocked; the aux phase trains on the failure transitions alone); a suffix names the flag a cell adds "
-          "(`eps0.7` = `--epsilon 0.7`, `mem5000` = `--shield-memory 5000`; `ABBREV` in benchmarks/run_grid.py).\n")
+          "(`eps0.7` = `--epsilon 0.7`, `mem5000` = `--shield-memory 5000`, `fitbackground` = `--shield-fit "
+          "background`; `ABBREV` in benchmarks/run_grid.py).\n")
         rows = []
         for env, c in variant_rows:
             s, p = stats[(env, c)], stats[(env, "ppo")]
