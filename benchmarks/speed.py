@@ -629,9 +629,10 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
             if ratio is not None and ratio < TARGET_PSPO_OVER_PPO:
                 if run.get("sps_no_fit"):
                     note += f" (refits taken out: {fmt(run['sps_no_fit'] / ppo, '.0%')})"
-                for fast in ("pspo_mem", "pspo_mem_bg"):  # the same active shield with the faster options
+                active = "pspo_eps" if "pspo_eps" in r["runs"] else "pspo"  # the run the faster options vary
+                for fast in ("pspo_mem", "pspo_mem_bg") if key == active else ():
                     fast_sps = r["runs"].get(fast, {}).get("sps")
-                    if fast_sps and key == ("pspo_eps" if "pspo_eps" in r["runs"] else "pspo"):
+                    if fast_sps:
                         extra = flags[fast][len(flags.get("pspo_eps", ())):]  # without the shared --epsilon
                         note += f" (with {' '.join(extra)}: {fmt(fast_sps / ppo, '.0%')})"
             ratio_rows.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
