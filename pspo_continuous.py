@@ -42,7 +42,7 @@ from flax.training.train_state import TrainState
 from shield import (AdaptiveShield, EnvSpecError, evaluate_episodes, failures_after, forest_predict, make_vector_env,
                     resolve_env, step_outcome)
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
-                         NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, evaluate_run, progress,
+                         NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
                          require, to_host)
 
 
@@ -551,18 +551,18 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         """Evaluation: the mean action, clipped to the action space."""
         return jnp.clip(actor.apply(actor_params, obs)[0], low, high)
 
-    def shielded_greedy(actor_params, forest, obs, key, epsilon):
-        """--evaluate --eval-shield: L6-15 with the mean action as the first candidate and K - 1 draws from
-        pi after it. Returns the executed actions, whether the mean was blocked, the fallback flags, the key."""
+    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
+        """load(...).predict, --evaluate: L6-15 over K draws from pi, the mean action first if `deterministic`."""
         mean, log_std = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
         _, executed, _, _, blocked, fallback = shielded_sample(
-            mean, log_std, sub, obs, forest, epsilon, low, high, args.n_max_samp, args.shield_trees, True, args.fallback,
-            greedy_first=True)
+            mean, log_std, sub, obs, forest, epsilon, low, high, args.n_max_samp, args.shield_trees, shielded, args.fallback,
+            greedy_first=deterministic)
         return executed, blocked[:, 0], fallback, key
 
-    select_action, policy_phase, aux_phase, aux_update, greedy_action, shielded_greedy = (
-        TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action, shielded_greedy))
+    select_action, policy_phase, aux_phase, aux_update, greedy_action = (
+        TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action))
+    policy_action = TimedJit(policy_action, static_argnums=(5, 6))
     value_jit = TimedJit(value_fn)
     gae_jit = TimedJit(partial(gae, gamma=args.gamma, lam=args.gae_lambda))
     jitted = (select_action, policy_phase, aux_phase, aux_update, greedy_action, value_jit, gae_jit)
@@ -573,8 +573,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         result = evaluate_episodes(eval_envs, lambda obs: greedy_action(actor_params, obs), seed)
         return float(result["returns"].mean()), float(result["failed"].mean())
 
-    if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor (and shield); nothing is trained
-        return evaluate_run(args, spec, actor_state.params, greedy_action, shielded_greedy)
+    if args.evaluate is not None:  # --evaluate RUN_DIR, load(RUN_DIR): the saved actor and shield; nothing is trained
+        return load_agent(args, spec, actor_state.params, greedy_action, policy_action)
 
     # -- Buffers, reused every epoch (static shapes) -------------------------------------------
     eb_obs = np.zeros((T, E, obs_dim), np.float32)
@@ -772,8 +772,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         f.write(serialization.to_bytes(actor_state.params))
     with open(run.path("critic.msgpack"), "wb") as f:
         f.write(serialization.to_bytes(critic_state.params))
-    if args.shield and not query_shield and shield.has_new_unsafe:  # epsilon = 1: fitted once, for the saved shield
-        shield.fit()
+    if args.shield and shield.has_new_unsafe and (not query_shield or shield.n_fits == 0):  # epsilon 1, or no refit
+        shield.fit()  # yet: fitted once, so that the saved shield holds the run's failures
     shield.save(run.path("shield.pkl"))
     with open(run.path("shield_rules.txt"), "w") as f:
         f.write(shield.rules())
@@ -783,6 +783,13 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         eval_envs.close()
     print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {run.elapsed():.1f} s",
           file=sys.stderr)
+
+
+def load(run_dir):
+    """A finished run of this script as an agent for your own code: `load(run_dir).predict(obs,
+    deterministic=True, shielded=False) -> (action, info)` (shield.runs.Agent; README, "Evaluate and plot
+    what you trained"). Raises ArgumentError, in one line, for what --evaluate refuses."""
+    return load_run(run_dir, Args, "pspo_continuous", validate, main)
 
 
 if __name__ == "__main__":

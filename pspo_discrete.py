@@ -30,7 +30,7 @@ from flax.training.train_state import TrainState
 from shield import (AdaptiveShield, EnvSpecError, all_action_rows, evaluate_episodes, failures_after, forest_predict,
                     make_vector_env, resolve_env, step_outcome)
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
-                         NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, evaluate_run, progress,
+                         NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
                          require, to_host)
 
 
@@ -476,19 +476,19 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     def greedy_action(actor_params, obs):
         return jnp.argmax(actor.apply(actor_params, obs), axis=-1)
 
-    def shielded_greedy(actor_params, forest, obs, key, epsilon):
-        """--evaluate --eval-shield: L6-15 with the greedy action as the first candidate and K - 1 draws
-        from pi after it. Returns the actions, whether the greedy one was blocked, the fallback flags, the key."""
+    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
+        """load(...).predict, --evaluate: L6-15 over K draws from pi, the greedy action first if `deterministic`."""
         logits = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
         candidates = jax.random.categorical(sub, logits[:, None, :], shape=(obs.shape[0], args.n_max_samp))
-        candidates = candidates.at[:, 0].set(jnp.argmax(logits, axis=-1))
-        p = jnp.take_along_axis(action_unsafe_prob(forest, obs), candidates, axis=1)
+        candidates = candidates.at[:, 0].set(jnp.argmax(logits, axis=-1)) if deterministic else candidates
+        p = jnp.take_along_axis(action_unsafe_prob(forest, obs), candidates, axis=1) if shielded else 0 * candidates
         idx, blocked, fallback = first_allowed(p, epsilon, args.fallback)
         return jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0], blocked[:, 0], fallback, key
 
-    select_action, policy_phase, aux_phase, aux_update, greedy_action, shielded_greedy = (
-        TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action, shielded_greedy))
+    select_action, policy_phase, aux_phase, aux_update, greedy_action = (
+        TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action))
+    policy_action = TimedJit(policy_action, static_argnums=(5, 6))
     value_jit = TimedJit(value_fn)
     gae_jit = TimedJit(partial(gae, gamma=args.gamma, lam=args.gae_lambda))
     jitted = (select_action, policy_phase, aux_phase, aux_update, greedy_action, value_jit, gae_jit)
@@ -499,8 +499,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         result = evaluate_episodes(eval_envs, lambda obs: greedy_action(actor_params, obs), seed)
         return float(result["returns"].mean()), float(result["failed"].mean())
 
-    if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor (and shield); nothing is trained
-        return evaluate_run(args, spec, actor_state.params, greedy_action, shielded_greedy)
+    if args.evaluate is not None:  # --evaluate RUN_DIR, load(RUN_DIR): the saved actor and shield; nothing is trained
+        return load_agent(args, spec, actor_state.params, greedy_action, policy_action)
 
     # -- Buffers, reused every epoch (static shapes) -------------------------------------------
     eb_obs = np.zeros((T, E, obs_dim), np.float32)
@@ -696,8 +696,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         f.write(serialization.to_bytes(actor_state.params))
     with open(run.path("critic.msgpack"), "wb") as f:
         f.write(serialization.to_bytes(critic_state.params))
-    if args.shield and not query_shield and shield.has_new_unsafe:  # epsilon = 1: fitted once, for the saved shield
-        shield.fit()
+    if args.shield and shield.has_new_unsafe and (not query_shield or shield.n_fits == 0):  # epsilon 1, or no refit
+        shield.fit()  # yet: fitted once, so that the saved shield holds the run's failures
     shield.save(run.path("shield.pkl"))
     with open(run.path("shield_rules.txt"), "w") as f:
         f.write(shield.rules())
@@ -707,6 +707,13 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         eval_envs.close()
     print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {run.elapsed():.1f} s",
           file=sys.stderr)
+
+
+def load(run_dir):
+    """A finished run of this script as an agent for your own code: `load(run_dir).predict(obs,
+    deterministic=True, shielded=False) -> (action, info)` (shield.runs.Agent; README, "Evaluate and plot
+    what you trained"). Raises ArgumentError, in one line, for what --evaluate refuses."""
+    return load_run(run_dir, Args, "pspo_discrete", validate, main)
 
 
 if __name__ == "__main__":

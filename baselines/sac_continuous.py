@@ -44,7 +44,7 @@ from flax.training.train_state import TrainState
 
 from shield import EnvSpecError, evaluate_episodes, make_vector_env, resolve_env, step_outcome
 from shield.runs import (BASE_COLUMNS, DESCRIBED, ArgumentError, NonFiniteError, Run, TimedJit, check_finite,
-                         check_output_dir, cli_main, evaluate_run, progress, require, to_host)
+                         check_output_dir, cli_main, load_agent, load_run, progress, require, to_host)
 
 
 @dataclass
@@ -324,6 +324,12 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         """Evaluation: the deterministic action tanh(mean), in [-1, 1]^A."""
         return jnp.tanh(actor.apply(actor_params, obs)[0])
 
+    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
+        """An agent's action drawn from pi (load(...).predict(obs, deterministic=False)). A baseline has no
+        shield: `forest`, `epsilon` and the flags go unused (the PSPO scripts' signature)."""
+        action, key = select_action(actor_params, obs, key)
+        return to_env(action), None, None, key
+
     select_action, update, greedy_action = (TimedJit(f) for f in (select_action, update, greedy_action))
     jitted = (select_action, update, greedy_action)
     compile_seconds = lambda: sum(f.compile_seconds for f in jitted)
@@ -334,7 +340,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         return float(result["returns"].mean()), float(result["failed"].mean())
 
     if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor; nothing is trained
-        return evaluate_run(args, spec, actor_state.params, lambda params, obs: to_env(greedy_action(params, obs)))
+        return load_agent(args, spec, actor_state.params, lambda params, obs: to_env(greedy_action(params, obs)),
+                          policy_action)
 
     # -- Replay buffer: preallocated numpy, a ring over `capacity` transitions ---------------------
     capacity = min(args.replay_size, args.epochs * N)
@@ -481,6 +488,13 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         eval_envs.close()
     print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {run.elapsed():.1f} s",
           file=sys.stderr)
+
+
+def load(run_dir):
+    """A finished run of this script as an agent for your own code: `load(run_dir).predict(obs,
+    deterministic=True) -> (action, info)` (shield.runs.Agent; README, "Evaluate and plot what you
+    trained"). Raises ArgumentError, in one line, for what --evaluate refuses."""
+    return load_run(run_dir, Args, "baselines/sac_continuous", validate, main)
 
 
 if __name__ == "__main__":

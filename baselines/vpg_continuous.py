@@ -39,7 +39,7 @@ from flax.training.train_state import TrainState
 
 from shield import EnvSpecError, evaluate_episodes, make_vector_env, resolve_env, step_outcome
 from shield.runs import (BASE_COLUMNS, DESCRIBED, ArgumentError, NonFiniteError, Run, TimedJit, check_finite,
-                         check_output_dir, cli_main, evaluate_run, progress, require, to_host)
+                         check_output_dir, cli_main, load_agent, load_run, progress, require, to_host)
 
 
 @dataclass
@@ -273,8 +273,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         """Evaluation: the mean action, clipped to the action space."""
         return jnp.clip(actor.apply(actor_params, obs)[0], low, high)
 
-    select_action, advantages, update, greedy_action, value_jit = (
-        TimedJit(f) for f in (select_action, advantages, update, greedy_action, value_fn))
+    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
+        """An agent's action drawn from pi (load(...).predict(obs, deterministic=False)). A baseline has no
+        shield: `forest`, `epsilon` and the flags go unused (the PSPO scripts' signature)."""
+        mean, log_std = actor.apply(actor_params, obs)
+        key, sub = jax.random.split(key)
+        return jnp.clip(mean + jnp.exp(log_std) * jax.random.normal(sub, mean.shape), low, high), None, None, key
+
+    select_action, advantages, update, greedy_action, value_jit, policy_action = (
+        TimedJit(f) for f in (select_action, advantages, update, greedy_action, value_fn, policy_action))
     jitted = (select_action, advantages, update, greedy_action, value_jit)
     compile_seconds = lambda: sum(f.compile_seconds for f in jitted)
 
@@ -284,7 +291,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         return float(result["returns"].mean()), float(result["failed"].mean())
 
     if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor; nothing is trained
-        return evaluate_run(args, spec, actor_state.params, greedy_action)
+        return load_agent(args, spec, actor_state.params, greedy_action, policy_action)
 
     # -- Buffers, reused every epoch (static shapes) -------------------------------------------
     buf_obs = np.zeros((T, E, obs_dim), np.float32)
@@ -408,6 +415,13 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         eval_envs.close()
     print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {run.elapsed():.1f} s",
           file=sys.stderr)
+
+
+def load(run_dir):
+    """A finished run of this script as an agent for your own code: `load(run_dir).predict(obs,
+    deterministic=True) -> (action, info)` (shield.runs.Agent; README, "Evaluate and plot what you
+    trained"). Raises ArgumentError, in one line, for what --evaluate refuses."""
+    return load_run(run_dir, Args, "baselines/vpg_continuous", validate, main)
 
 
 if __name__ == "__main__":

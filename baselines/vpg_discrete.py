@@ -34,7 +34,7 @@ from flax.training.train_state import TrainState
 
 from shield import EnvSpecError, evaluate_episodes, make_vector_env, resolve_env, step_outcome
 from shield.runs import (BASE_COLUMNS, DESCRIBED, ArgumentError, NonFiniteError, Run, TimedJit, check_finite,
-                         check_output_dir, cli_main, evaluate_run, progress, require, to_host)
+                         check_output_dir, cli_main, load_agent, load_run, progress, require, to_host)
 
 
 @dataclass
@@ -238,8 +238,14 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     def greedy_action(actor_params, obs):
         return jnp.argmax(actor.apply(actor_params, obs), axis=-1)
 
-    select_action, advantages, update, greedy_action, value_jit = (
-        TimedJit(f) for f in (select_action, advantages, update, greedy_action, value_fn))
+    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
+        """An agent's action drawn from pi (load(...).predict(obs, deterministic=False)). A baseline has no
+        shield: `forest`, `epsilon` and the flags go unused (the PSPO scripts' signature)."""
+        key, sub = jax.random.split(key)
+        return jax.random.categorical(sub, actor.apply(actor_params, obs)), None, None, key
+
+    select_action, advantages, update, greedy_action, value_jit, policy_action = (
+        TimedJit(f) for f in (select_action, advantages, update, greedy_action, value_fn, policy_action))
     jitted = (select_action, advantages, update, greedy_action, value_jit)
     compile_seconds = lambda: sum(f.compile_seconds for f in jitted)
 
@@ -249,7 +255,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         return float(result["returns"].mean()), float(result["failed"].mean())
 
     if args.evaluate is not None:  # --evaluate RUN_DIR: the saved actor; nothing is trained
-        return evaluate_run(args, spec, actor_state.params, greedy_action)
+        return load_agent(args, spec, actor_state.params, greedy_action, policy_action)
 
     # -- Buffers, reused every epoch (static shapes) -------------------------------------------
     buf_obs = np.zeros((T, E, obs_dim), np.float32)
@@ -374,6 +380,13 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         eval_envs.close()
     print(f"{run.dir}: {cum_failures} failed / {cum_episodes} episodes in {run.elapsed():.1f} s",
           file=sys.stderr)
+
+
+def load(run_dir):
+    """A finished run of this script as an agent for your own code: `load(run_dir).predict(obs,
+    deterministic=True) -> (action, info)` (shield.runs.Agent; README, "Evaluate and plot what you
+    trained"). Raises ArgumentError, in one line, for what --evaluate refuses."""
+    return load_run(run_dir, Args, "baselines/vpg_discrete", validate, main)
 
 
 if __name__ == "__main__":

@@ -142,9 +142,19 @@ def register_env(spec: EnvSpec) -> EnvSpec:
     return spec
 
 
-def check_env(spec: EnvSpec, steps: int = 20) -> None:
+def check_env(spec: EnvSpec, steps: int = 200) -> None:
     """What register_env cannot see: build the env, compare its spaces with the spec, and run the
-    constraint on the reset observation and `steps` random steps. Raises EnvSpecError in one line."""
+    constraint on the reset observation and every observation of `steps` random steps. Raises
+    EnvSpecError in one line.
+
+    The same walk bounds the penalty. Failing at step t scores the penalty instead of the rest of
+    the episode, at worst min_reward * (T - t) under a T-step time limit, most negative at t = 0: a
+    penalty not below min_reward * T (not below 0 where no reward is negative) makes failing on
+    purpose pay somewhere, and PPO learns it. min_reward is the most negative reward seen on a
+    random step that stays safe and does not terminate (what carrying on earns; a random walk may
+    miss the worst). One line on stderr warns, and the run goes on. Without a time limit a negative
+    reward bounds nothing, and nothing is said. The penalty is the spec's: a script's --penalty,
+    unknown here, replaces it."""
     try:
         env = gym.make(spec.gym_id)
     except Exception as e:
@@ -161,24 +171,50 @@ def check_env(spec: EnvSpec, steps: int = 20) -> None:
         if spec.discrete != isinstance(action, gym.spaces.Discrete) or not (
                 isinstance(action, gym.spaces.Discrete) or (isinstance(action, gym.spaces.Box) and len(action.shape) == 1)):
             raise EnvSpecError(f"{spec.gym_id}: discrete={spec.discrete}, but the action space is {action}")
+
+        def checked(obs, where: str) -> bool:
+            if np.shape(obs) != box.shape:
+                raise EnvSpecError(f"{spec.gym_id}: {where} returned an observation of shape {np.shape(obs)}, its "
+                                   f"observation space says {box.shape}")
+            return spec.safe(obs)
+
         action.seed(0)
         obs, _ = env.reset(seed=0)
-        for i in range(steps + 1):
-            if np.shape(obs) != box.shape:
-                raise EnvSpecError(f"{spec.gym_id}: {'reset' if i == 0 else 'step'} returned an observation of shape "
-                                   f"{np.shape(obs)}, its observation space says {box.shape}")
-            spec.safe(obs)
-            if i == steps:
-                break
-            obs, _, terminated, truncated, _ = env.step(action.sample())
+        checked(obs, "reset")
+        worst_reward = math.inf  # over the steps that carry on: safe and not terminating
+        for _ in range(steps):
+            obs, reward, terminated, truncated, _ = env.step(action.sample())
+            if checked(obs, "step") and not terminated:
+                worst_reward = min(worst_reward, float(reward))
             if terminated or truncated:
                 obs, _ = env.reset()
+                checked(obs, "reset")
+        time_limit = env.spec.max_episode_steps if env.spec is not None else None
     except EnvSpecError:
         raise
     except Exception as e:
         raise EnvSpecError(f"{spec.gym_id}: a random-action check of the env failed: {type(e).__name__}: {e}") from None
     finally:
         env.close()
+    _warn_if_failing_pays(spec, worst_reward, time_limit, steps)
+
+
+def _warn_if_failing_pays(spec: EnvSpec, worst_reward: float, time_limit: int | None, steps: int) -> None:
+    """check_env's penalty bound (see there), as one warning line when the spec's penalty is not below it."""
+    if worst_reward == math.inf:  # no step carried on: nothing to compare
+        return
+    if worst_reward >= 0:
+        worst_return, why = 0.0, f"no reward seen in {steps} random steps is negative"
+    elif time_limit is None:
+        return
+    else:
+        worst_return = worst_reward * time_limit
+        why = f"the worst reward seen in {steps} random steps, {worst_reward:.4g}, times the {time_limit}-step time limit"
+    if spec.penalty < worst_return:
+        return
+    print(f"[shield] warning: {spec.gym_id}: the EnvSpec's penalty {spec.penalty:g} is not below {worst_return:.1f}, "
+          f"the worst return of carrying on ({why}), so failing on purpose can pay; set a lower one with --penalty "
+          "or in the EnvSpec", file=sys.stderr)
 
 
 def _import_module(module: str, env_id: str) -> None:
@@ -230,13 +266,16 @@ def resolve_env(env_id: str, verbose: bool = True) -> EnvSpec:
                           f"supported: {', '.join(supported_ids())}")
 
 
-class SafetyWrapper(gym.Wrapper):
+class SafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Evaluates the constraint on the raw next observation. On a violation the episode is
     terminated (not truncated), the reward is replaced by the penalty and `info["unsafe"]` is True.
     A time-limit truncation alone is never a failure."""
 
     def __init__(self, env: gym.Env, spec: EnvSpec, penalty: float):
-        super().__init__(env)
+        # Recorded so that `env.spec` can rebuild the wrapper (gymnasium's env checker does). Not
+        # deep-copied: the EnvSpec is frozen, and its constraint stays the user's own object.
+        gym.utils.RecordConstructorArgs.__init__(self, spec=spec, penalty=penalty, _disable_deepcopy=True)
+        gym.Wrapper.__init__(self, env)
         self.safety_spec = spec
         self.penalty = float(penalty)
 
@@ -249,11 +288,24 @@ class SafetyWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-def make_env(env_id: str, penalty: float | None = None, verbose: bool = True, **kwargs) -> gym.Env:
-    """One safety-wrapped env. `penalty` defaults to the Table 1 value."""
+def make_env(env_id: str, penalty: float | None = None, verbose: bool = True, video_dir: str | None = None,
+             **kwargs) -> gym.Env:
+    """One safety-wrapped env. `penalty` defaults to the Table 1 value. With `video_dir`, its first
+    episode is recorded there as `evaluate-episode-0.mp4` (gymnasium's RecordVideo over rgb_array
+    frames, written when that episode ends)."""
     spec = resolve_env(env_id, verbose)
-    env = gym.make(spec.gym_id, **kwargs)
-    return SafetyWrapper(env, spec, spec.penalty if penalty is None else penalty)
+    if video_dir is not None:
+        if kwargs.get("render_mode", "rgb_array") != "rgb_array":
+            raise ValueError(f"make_env: a video is recorded from rgb_array frames, not render_mode={kwargs['render_mode']!r}")
+        kwargs["render_mode"] = "rgb_array"
+        if "DISPLAY" not in os.environ:  # headless: MuJoCo renders through EGL, pygame (Box2D, CartPole) offscreen
+            os.environ.setdefault("MUJOCO_GL", "egl")
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        warnings.filterwarnings("ignore", message=".*Overwriting existing videos")  # a second --capture-video
+    env = SafetyWrapper(gym.make(spec.gym_id, **kwargs), spec, spec.penalty if penalty is None else penalty)
+    if video_dir is None:
+        return env
+    return gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda episode: episode == 0, name_prefix="evaluate")
 
 
 class SafeVectorEnv(gym.vector.SyncVectorEnv):
@@ -293,19 +345,9 @@ def make_vector_env(env_id: str, num_envs: int, penalty: float | None = None, ve
     With `video_dir`, the first episode of the first env is recorded there as an mp4 (gymnasium's
     RecordVideo, written when that episode ends)."""
     spec = resolve_env(env_id, verbose)
-
-    def recorded():
-        if "DISPLAY" not in os.environ:  # headless: MuJoCo renders through EGL, pygame (Box2D, CartPole) offscreen
-            os.environ.setdefault("MUJOCO_GL", "egl")
-            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-        warnings.filterwarnings("ignore", message=".*Overwriting existing videos")  # a second --capture-video
-        env = make_env(spec.gym_id, penalty, verbose=False, render_mode="rgb_array")
-        return gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda episode: episode == 0,
-                                        name_prefix="evaluate")
-
     thunks = [lambda: make_env(spec.gym_id, penalty, verbose=False) for _ in range(num_envs)]
     if video_dir is not None:
-        thunks[0] = recorded
+        thunks[0] = lambda: make_env(spec.gym_id, penalty, verbose=False, video_dir=video_dir)
     return SafeVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 

@@ -33,8 +33,8 @@ TIMING_COLUMNS = {"sps", "wall_time", "collect_seconds", "update_seconds", "comp
 PACKAGES = ["jax", "jaxlib", "flax", "optax", "gymnasium", "numpy", "scikit-learn", "tyro", "wandb", "mujoco", "box2d"]
 
 
-class ArgumentError(Exception):
-    pass
+class ArgumentError(ValueError):
+    """Bad input, said in one line: the scripts print it and exit 2; `load()` raises it."""
 
 
 # For an Args field whose None default its docstring explains ("default: Table 1"): tyro would add
@@ -199,16 +199,17 @@ def to_host(train_state) -> dict:
     return jax.device_get({"params": train_state.params, "opt_state": train_state.opt_state, "step": train_state.step})
 
 
-# -- Evaluating a finished run (--evaluate RUN_DIR) -------------------------------------------------
+# -- A finished run as an agent: load(run_dir).predict(obs), and --evaluate RUN_DIR ---------------
 EVALUATE_FLAGS = ("evaluate", "eval_episodes", "eval_shield", "capture_video", "quiet")
+EVAL_SEED_OFFSET, SHIELD_KEY_OFFSET = 20_000, 30_000  # --evaluate's episodes, and its candidate draws
 
 
-def load_finished_run(run_dir: str, script: str) -> dict:
+def load_finished_run(run_dir: str, script: str, flag: str = "--evaluate") -> dict:
     """The config.json of a run that `script` finished (its actor.msgpack is written at the end),
     refused with one clear message (ArgumentError) otherwise."""
-    require(os.path.isdir(run_dir), f"--evaluate {run_dir!r} is not a directory")
+    require(os.path.isdir(run_dir), f"{flag} {run_dir!r} is not a directory")
     path = os.path.join(run_dir, "config.json")
-    require(os.path.isfile(path), f"--evaluate {run_dir!r} has no config.json: not a run directory")
+    require(os.path.isfile(path), f"{flag} {run_dir!r} has no config.json: not a run directory")
     try:
         with open(path) as f:
             config = json.load(f)
@@ -216,13 +217,132 @@ def load_finished_run(run_dir: str, script: str) -> dict:
     except Exception as e:
         raise ArgumentError(f"cannot read {path!r}: {type(e).__name__}: {e}")
     require(os.path.basename(written_by) == os.path.basename(script),
-            f"--evaluate {run_dir!r} is a run of {written_by}.py, not of {script}.py")
+            f"{flag} {run_dir!r} is a run of {written_by}.py, not of {script}.py")
     if not os.path.isfile(os.path.join(run_dir, "actor.msgpack")):
         require(not os.path.isfile(os.path.join(run_dir, CHECKPOINT_NAME)),
-                f"--evaluate {run_dir!r} is not finished (no actor.msgpack yet; --resume it to finish it)")
-        raise ArgumentError(f"--evaluate {run_dir!r} keeps no saved actor (no actor.msgpack, no checkpoint: the "
+                f"{flag} {run_dir!r} is not finished (no actor.msgpack yet; --resume it to finish it)")
+        raise ArgumentError(f"{flag} {run_dir!r} keeps no saved actor (no actor.msgpack, no checkpoint: the "
                             "committed results/ runs hold only metrics.csv and config.json)")
     return config
+
+
+class Agent:
+    """A finished run's actor (and its saved shield), for a user's own code: `load(run_dir)` of the
+    script that trained it returns one (README, "Evaluate and plot what you trained").
+
+    `predict(obs, deterministic=True, shielded=False) -> (action, info)` takes one observation or a
+    batch: the greedy action (or one drawn from pi), or, `shielded`, the first candidate that the
+    run's shield allows (the greedy action first, then K - 1 draws from pi, as --eval-shield); `info`
+    says then whether the first candidate was `blocked` and whether every one was (`fallback`).
+    Draws come from the agent's own key, PRNGKey(seed + 30000) at load, split once per call that
+    draws, so a loop of the same calls on the same seeds takes the same actions every time."""
+
+    def __init__(self, run_dir: str, args, spec, params, greedy_action, policy_action):
+        import jax
+
+        self.run_dir, self.config, self.spec, self.params = run_dir, dataclasses.asdict(args), spec, params
+        self.eval_seed = args.seed + EVAL_SEED_OFFSET
+        """the reset seed of --evaluate's first episode (episode i: eval_seed + i)"""
+        self._greedy, self._act = greedy_action, policy_action
+        self._key = jax.random.PRNGKey(args.seed + SHIELD_KEY_OFFSET)
+        self.has_shield = hasattr(args, "shield")  # a PSPO script's run (a baseline has none)
+        self.shield = None  # AdaptiveShield: read from shield.pkl at the first shielded action
+
+    def make_env(self, **kwargs):
+        """The run's env as it trained: its gymnasium id, its constraint and its penalty (shield.make_env)."""
+        from shield.envs import make_env
+
+        return make_env(self.spec.gym_id, self.config["penalty"], verbose=False, **kwargs)
+
+    def check_shield(self, flag: str = "predict(shielded=True)") -> None:
+        """Read the run's shield once; refuse, in one line (ArgumentError), a shielded action it cannot give."""
+        from shield.adaptive import AdaptiveShield
+
+        require(self.has_shield, f"{flag}: {self.run_dir!r} is a run of a baseline, which has no shield")
+        if self.shield is None:
+            path = os.path.join(self.run_dir, "shield.pkl")
+            require(os.path.isfile(path), f"{flag}: {self.run_dir!r} has no shield.pkl")
+            try:
+                self.shield = AdaptiveShield.load(path)
+            except Exception as e:  # any unpickling failure means the same thing to the user
+                raise ArgumentError(f"{flag}: cannot read {path!r}: {type(e).__name__}: {e}")
+        if self.shield.n_fits == 0:
+            why = ("it was trained with --no-shield" if not self.config.get("shield", True) else
+                   "no failure was seen in training" if self.shield.n_unsafe == 0 else
+                   f"its {self.shield.n_unsafe} unsafe samples came before the first refit (fewer than --n-ss-update "
+                   f"{self.config['n_ss_update']} episodes ended after them), and this code's runs fit it at the end")
+            raise ArgumentError(f"{flag}: the shield of {self.run_dir!r} was never fitted: {why}")
+
+    def predict(self, obs, deterministic: bool = True, shielded: bool = False):
+        import numpy as np
+
+        obs = np.asarray(obs, np.float32)
+        single = obs.ndim == 1
+        batch = obs[None] if single else obs
+        info = {}
+        if deterministic and not shielded:  # draws nothing: the key is left as it is
+            actions = np.asarray(self._greedy(self.params, batch))
+        else:
+            if shielded:
+                self.check_shield()
+            forest, epsilon = (self.shield.arrays, self.config["epsilon"]) if shielded else (None, 1.0)
+            actions, blocked, fallback, self._key = self._act(self.params, forest, batch, self._key,
+                                                              np.float32(epsilon), deterministic, shielded)
+            actions = np.asarray(actions)
+            if shielded:
+                info = {"blocked": np.asarray(blocked), "fallback": np.asarray(fallback)}
+        if single:
+            actions, info = actions[0], {k: bool(v[0]) for k, v in info.items()}
+        return actions, info
+
+
+def load_agent(args, spec, actor_template, greedy_action, policy_action) -> Agent:
+    """The agent of the finished run args.evaluate, for every script: its actor.msgpack read into
+    `actor_template`. `greedy_action(params, obs)`; `policy_action(params, forest, obs, key, epsilon,
+    deterministic, shielded) -> (actions, first candidate blocked, fallback, key)`."""
+    from flax import serialization
+
+    with open(os.path.join(args.evaluate, "actor.msgpack"), "rb") as f:
+        try:
+            params = serialization.from_bytes(actor_template, f.read())
+        except Exception as e:
+            raise ArgumentError(f"{args.evaluate}/actor.msgpack does not fit this script's actor "
+                                f"({type(e).__name__}: {e})")
+    return Agent(args.evaluate, args, spec, params, greedy_action, policy_action)
+
+
+def load_run(run_dir, args_class, script: str, validate, main) -> Agent:
+    """The scripts' `load(run_dir)`: a finished run of `script` as an Agent, or ArgumentError in one line."""
+    args, spec, _ = parse(args_class, script, validate, ["--evaluate", os.fspath(run_dir), "--quiet"], flag="load()")
+    return main(args, spec, None)
+
+
+def play(agent: Agent, episodes: int, shielded: bool, video_dir: str | None = None) -> dict:
+    """--evaluate: `episodes` episodes one after another on seeds eval_seed, eval_seed + 1, ..., through
+    agent.predict, as a user's own loop would (README). Per episode `returns`, `lengths`, `failed`;
+    over the steps, `steps`, `blocked` (the greedy action refused) and `fallbacks` (every candidate)."""
+    import numpy as np
+
+    env = agent.make_env() if video_dir is None else agent.make_env(video_dir=video_dir)
+    returns, lengths, failed = np.zeros(episodes), np.zeros(episodes, np.int64), np.zeros(episodes, bool)
+    blocked = fallbacks = 0
+    try:
+        for i in range(episodes):
+            obs, _ = env.reset(seed=agent.eval_seed + i)
+            done = False
+            while not done:
+                action, info = agent.predict(obs, deterministic=True, shielded=shielded)
+                obs, reward, terminated, truncated, step_info = env.step(action)
+                returns[i] += reward
+                lengths[i] += 1
+                blocked += info.get("blocked", False)
+                fallbacks += info.get("fallback", False)
+                done = terminated or truncated
+            failed[i] = step_info["unsafe"]
+    finally:
+        env.close()  # RecordVideo writes the mp4 here at the latest
+    return {"returns": returns, "lengths": lengths, "failed": failed, "steps": int(lengths.sum()),
+            "blocked": blocked, "fallbacks": fallbacks}
 
 
 def evaluation_line(result: dict, run_dir: str, shielded: bool) -> str:
@@ -239,57 +359,26 @@ def evaluation_line(result: dict, run_dir: str, shielded: bool) -> str:
     return line
 
 
-def evaluate_run(args, spec, actor_template, greedy_action, shielded_action=None) -> None:
-    """--evaluate RUN_DIR, for every script: load the run's actor (`actor_template` gives its pytree),
-    play --eval-episodes episodes with `greedy_action(params, obs)`, or with --eval-shield under the
-    run's saved shield, `shielded_action(params, forest, obs, key, epsilon) -> (actions, greedy blocked,
-    fallback, key)`, and print one line. --capture-video records the first episode in RUN_DIR/videos/."""
-    import jax
-    import numpy as np
-    from flax import serialization
+def evaluate_run(agent: Agent, args) -> None:
+    """--evaluate RUN_DIR, for every script: play --eval-episodes episodes with the agent, greedy (with
+    --eval-shield under its shield), and print one line. --capture-video records the first episode in
+    RUN_DIR/videos/."""
+    from shield.envs import EnvSpecError
 
-    from shield.adaptive import AdaptiveShield
-    from shield.envs import EnvSpecError, evaluate_episodes, make_vector_env
-
-    with open(os.path.join(args.evaluate, "actor.msgpack"), "rb") as f:
-        try:
-            params = serialization.from_bytes(actor_template, f.read())
-        except Exception as e:
-            raise ArgumentError(f"--evaluate: {args.evaluate}/actor.msgpack does not fit this script's actor "
-                                f"({type(e).__name__}: {e})")
     shielded = getattr(args, "eval_shield", False)  # the baselines have no shield, nor the flag
-    if not shielded:
-        def act(obs):
-            return greedy_action(params, obs)
-    else:
-        path = os.path.join(args.evaluate, "shield.pkl")
-        require(os.path.isfile(path), f"--eval-shield: {args.evaluate!r} has no shield.pkl")
-        try:
-            shield = AdaptiveShield.load(path)
-        except Exception as e:  # any unpickling failure means the same thing to the user
-            raise ArgumentError(f"--eval-shield: cannot read {path!r}: {type(e).__name__}: {e}")
-        require(shield.n_fits > 0, f"--eval-shield: the shield of {args.evaluate!r} was never fitted "
-                                   "(trained with --no-shield, or no failure was seen)")
-        key, epsilon = [jax.random.PRNGKey(args.seed + 30_000)], np.float32(args.epsilon)
-
-        def act(obs):
-            actions, blocked, fallback, key[0] = shielded_action(params, shield.arrays, obs, key[0], epsilon)
-            return actions, blocked, fallback
+    if shielded:
+        agent.check_shield("--eval-shield")
     video_dir = os.path.join(args.evaluate, "videos") if args.capture_video else None
     if video_dir is not None:
         import gymnasium as gym
 
-        probe = gym.make(spec.gym_id)
+        probe = gym.make(agent.spec.gym_id)
         modes = probe.metadata.get("render_modes", [])
         probe.close()
-        require("rgb_array" in modes, f"--capture-video: {spec.gym_id} cannot render frames (its render_modes are "
-                                      f"{modes}; recording needs 'rgb_array')")
+        require("rgb_array" in modes, f"--capture-video: {agent.spec.gym_id} cannot render frames (its render_modes "
+                                      f"are {modes}; recording needs 'rgb_array')")
     try:
-        envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False, video_dir=video_dir)
-        try:
-            result = evaluate_episodes(envs, act, args.seed + 20_000)
-        finally:
-            envs.close()  # RecordVideo writes the mp4 here at the latest
+        result = play(agent, args.eval_episodes, shielded, video_dir)
     except (ArgumentError, EnvSpecError):
         raise
     except Exception as e:
@@ -302,7 +391,7 @@ def evaluate_run(args, spec, actor_template, greedy_action, shielded_action=None
         print(f"video: {os.path.join(video_dir, 'evaluate-episode-0.mp4')}")
 
 
-def parse(args_class, script: str, validate, argv=None):
+def parse(args_class, script: str, validate, argv=None, flag: str = "--evaluate"):
     """Command line -> (args, env spec, checkpoint or None). With --resume the run's saved
     arguments are used; from the command line only --epochs (to extend the run) and --quiet.
     With --evaluate too, and the evaluation's own flags. Bad input raises ArgumentError."""
@@ -317,7 +406,7 @@ def parse(args_class, script: str, validate, argv=None):
         if given:
             raise ArgumentError(f"--evaluate loads a run with its saved arguments: only --eval-episodes, --eval-shield, "
                                 f"--capture-video and --quiet may come with it (got {', '.join(given)})")
-        config = load_finished_run(args.evaluate, script)
+        config = load_finished_run(args.evaluate, script, flag)
         fields = {f.name for f in dataclasses.fields(args_class)}
         saved = args_class(**{k: v for k, v in config.items() if k in fields - set(EVALUATE_FLAGS)})
         args = dataclasses.replace(saved, **{k: getattr(args, k) for k in EVALUATE_FLAGS if k in fields})
@@ -389,7 +478,9 @@ def cli_main(args_class, script: str, validate, main) -> None:
     enable_compile_cache()
     run_jax_inline()
     try:
-        main(args, spec, checkpoint)
+        agent = main(args, spec, checkpoint)
+        if getattr(args, "evaluate", None) is not None:  # main() returned the run as an Agent
+            evaluate_run(agent, args)
     except ArgumentError as e:  # found only once the run is loaded (--evaluate)
         fail(str(e))
     except StopRequested as e:

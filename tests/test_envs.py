@@ -5,9 +5,13 @@ observation layouts, penalties, ids), not read back from `shield.envs`."""
 
 from __future__ import annotations
 
+import os
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 
 from shield.envs import (SafetyWrapper, UnknownEnvError, make_env, make_vector_env, resolve_env,
                          step_outcome, supported_ids)
@@ -229,6 +233,68 @@ def test_make_env_penalty_override():
         if terminated or truncated:
             break
     assert info["unsafe"] and reward == -3.5
+
+
+PAPER_IDS = ["CartPole-v1", "InvertedPendulum-v5", "LunarLander-v3", "LunarLanderContinuous-v3"]
+
+
+@pytest.mark.parametrize("env_id", PAPER_IDS)
+def test_gymnasium_env_checker_passes_and_spec_rebuilds_the_wrapper(env_id):
+    """gymnasium's own checker rebuilds the env from `env.spec`, the safety wrapper included. Its
+    render check is skipped: "human" rendering needs a display, which CI has not."""
+    env = make_env(env_id, penalty=-4.5, verbose=False)
+    with warnings.catch_warnings():  # its advice (infinite bounds, a wrapped env), not failures
+        warnings.simplefilter("ignore")
+        gymnasium_check_env(env, skip_render_check=True)
+    rebuilt = env.spec.make()
+    assert isinstance(rebuilt, SafetyWrapper) and rebuilt.unwrapped.spec.id == env_id
+    assert rebuilt.safety_spec is env.safety_spec and rebuilt.penalty == -4.5  # the override, not Table 1's
+    assert rebuilt.spec.additional_wrappers == env.spec.additional_wrappers
+    env.close()
+    rebuilt.close()
+
+
+@pytest.fixture
+def headless(monkeypatch):
+    """No display, and the render variables that make_env sets are put back after the test."""
+    monkeypatch.delenv("DISPLAY", raising=False)
+    for name in ("MUJOCO_GL", "SDL_VIDEODRIVER"):
+        monkeypatch.setenv(name, "")  # recorded first, so teardown restores (or removes) it
+        monkeypatch.delenv(name)
+
+
+def test_make_env_video_dir_records_the_first_episode(tmp_path, headless):
+    pytest.importorskip("moviepy", reason="moviepy (gymnasium's video encoder) is not installed")
+    video_dir = str(tmp_path / "videos")
+    env = make_env("CartPole-v1", -3.5, verbose=False, video_dir=video_dir)
+    assert isinstance(env, gym.wrappers.RecordVideo) and isinstance(env.env, SafetyWrapper)
+    assert env.env.penalty == -3.5 and env.unwrapped.render_mode == "rgb_array"
+    assert (os.environ["MUJOCO_GL"], os.environ["SDL_VIDEODRIVER"]) == ("egl", "dummy")
+    env.reset(seed=0)
+    while True:  # pushing right fails within 50 steps; the video is written as the episode ends
+        _, reward, terminated, truncated, info = env.step(1)
+        if terminated or truncated:
+            break
+    assert info["unsafe"] and reward == -3.5
+    env.close()
+    assert os.listdir(video_dir) == ["evaluate-episode-0.mp4"]
+    assert os.path.getsize(os.path.join(video_dir, "evaluate-episode-0.mp4")) > 1000
+
+
+def test_make_vector_env_video_dir_wraps_the_first_env_only(tmp_path, headless):
+    envs = make_vector_env("CartPole-v1", 3, -2.0, verbose=False, video_dir=str(tmp_path))
+    first, *rest = envs.envs
+    assert isinstance(first, gym.wrappers.RecordVideo) and first.name_prefix == "evaluate"
+    assert isinstance(first.env, SafetyWrapper) and first.env.penalty == -2.0
+    assert first.unwrapped.render_mode == "rgb_array"
+    assert all(isinstance(e, SafetyWrapper) and e.penalty == -2.0 and e.unwrapped.render_mode is None for e in rest)
+    envs.close()
+    assert os.listdir(tmp_path) == []  # no episode ended, nothing written
+
+
+def test_make_env_video_dir_refuses_another_render_mode(tmp_path):
+    with pytest.raises(ValueError, match="rgb_array frames, not render_mode='human'"):
+        make_env("CartPole-v1", verbose=False, video_dir=str(tmp_path), render_mode="human")
 
 
 # -- SAME_STEP vector envs and step_outcome ----------------------------------------------------------

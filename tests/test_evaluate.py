@@ -37,6 +37,26 @@ def train(tmp_path, name, *flags, epochs=2):
     return str(run_dir)
 
 
+# with -n 2 (pytest.ini: --dist loadgroup) the tests that share these runs go to one worker, which trains them once
+SHARED_RUNS = pytest.mark.xdist_group("evaluate_runs")
+
+
+# Runs that several tests read (none of them writes into a run but --capture-video's videos/)
+@pytest.fixture(scope="module")
+def blocking_discrete(tmp_path_factory):  # epsilon 0: any action with a trace of unsafe mass is blocked
+    return train(tmp_path_factory.mktemp("blocking"), "pspo_discrete.py", "--epsilon", "0.0", "--n-ss-update", "3")
+
+
+@pytest.fixture(scope="module")
+def blocking_continuous(tmp_path_factory):
+    return train(tmp_path_factory.mktemp("blocking"), "pspo_continuous.py", "--epsilon", "0.0", "--n-ss-update", "3")
+
+
+@pytest.fixture(scope="module")
+def plain_discrete(tmp_path_factory):  # BASE1 (--no-shield --no-aux), one epoch
+    return train(tmp_path_factory.mktemp("plain"), "pspo_discrete.py", "--no-shield", "--no-aux", epochs=1)
+
+
 def evaluate(name, run_dir, *flags):
     r = script(name, "--evaluate", run_dir, *flags)
     assert r.returncode == 0, r.stderr
@@ -150,9 +170,9 @@ def test_baselines_evaluate_match_a_plain_gymnasium_loop(tmp_path, name):
     assert got["rate"] == pytest.approx(rate, abs=6e-4) and got["length"] == pytest.approx(length, abs=0.06)
 
 
-def test_eval_shield_reports_its_blocking(tmp_path):
-    # epsilon 0: any action with a trace of unsafe mass is blocked, so a fitted shield must block
-    run_dir = train(tmp_path, "pspo_discrete.py", "--epsilon", "0.0", "--n-ss-update", "3")
+@SHARED_RUNS
+def test_eval_shield_reports_its_blocking(blocking_discrete):
+    run_dir = blocking_discrete  # a fitted shield at epsilon 0 must block
     off = evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "3")
     on = evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "3", "--eval-shield")
     assert off["shield"] == "off" and on["shield"] == "on" and "blocked" not in off["stdout"]
@@ -162,8 +182,9 @@ def test_eval_shield_reports_its_blocking(tmp_path):
     assert 0 < blocked <= steps and 0 <= fallbacks <= blocked
 
 
-def test_eval_shield_continuous_puts_the_mean_action_first(tmp_path):
-    run_dir = train(tmp_path, "pspo_continuous.py", "--epsilon", "0.0", "--n-ss-update", "3")
+@SHARED_RUNS
+def test_eval_shield_continuous_puts_the_mean_action_first(blocking_continuous):
+    run_dir = blocking_continuous
     off = evaluate("pspo_continuous.py", run_dir, "--eval-episodes", "3")
     on = evaluate("pspo_continuous.py", run_dir, "--eval-episodes", "3", "--eval-shield")
     blocked, steps, fallbacks = map(int, re.search(
@@ -173,8 +194,9 @@ def test_eval_shield_continuous_puts_the_mean_action_first(tmp_path):
     assert on["shield"] == "on" and off["shield"] == "off"
 
 
-def test_evaluate_refuses_what_is_not_a_finished_run_of_that_script(tmp_path):
-    run_dir = train(tmp_path, "pspo_discrete.py", "--no-shield", "--no-aux", epochs=1)
+@SHARED_RUNS
+def test_evaluate_refuses_what_is_not_a_finished_run_of_that_script(tmp_path, plain_discrete):
+    run_dir = plain_discrete
     unfinished = str(tmp_path / "unfinished")
     shutil.copytree(run_dir, unfinished)
     os.remove(os.path.join(unfinished, "actor.msgpack"))
@@ -204,7 +226,8 @@ def test_evaluate_refuses_what_is_not_a_finished_run_of_that_script(tmp_path):
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], (
             args, r.stderr)
-    assert sorted(os.listdir(tmp_path)) == ["committed", "corrupt", "pspo_discrete", "unfinished"]  # nothing new
+    assert sorted(os.listdir(tmp_path)) == ["committed", "corrupt", "unfinished"]  # nothing new
+    assert sorted(os.listdir(run_dir)) == sorted(os.listdir(corrupt))
 
 
 def test_capture_video_writes_an_mp4_of_the_first_episode(tmp_path):
@@ -224,3 +247,114 @@ def test_capture_video_writes_an_mp4_of_the_first_episode(tmp_path):
     # recording changes nothing of the evaluation itself
     assert evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "2")["stdout"].strip().split(": ", 1)[1] == \
         got["stdout"].splitlines()[0].split(": ", 1)[1]
+
+
+# -- load(run_dir).predict: a trained agent in a user's own code ----------------------------------
+def readme_block():
+    """The README's predict block (the python block after its test marker), the run directory in it."""
+    text = open(os.path.join(ROOT, "README.md")).read()
+    block = text.split("<!-- the test suite runs this block", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    (path,) = re.findall(r'load\("([^"]+)"\)', block)
+    return block, path
+
+
+def record_predictions(monkeypatch):
+    """Every agent.predict call from here on, as (shielded, action, blocked)."""
+    from shield.runs import Agent
+
+    calls, predict = [], Agent.predict
+
+    def recording(self, obs, deterministic=True, shielded=False):
+        action, info = predict(self, obs, deterministic, shielded)
+        calls.append((shielded, np.asarray(action).tolist(), info.get("blocked")))
+        return action, info
+    monkeypatch.setattr(Agent, "predict", recording)
+    return calls
+
+
+@SHARED_RUNS
+def test_readme_predict_block_takes_the_actions_of_evaluate_and_eval_shield(blocking_discrete, monkeypatch, capsys):
+    run_dir = blocking_discrete  # its shield blocks: the shielded episodes differ from the greedy ones
+    block, path = readme_block()
+    monkeypatch.syspath_prepend(ROOT)
+    from shield.runs import evaluation_line, play
+
+    calls = record_predictions(monkeypatch)
+    exec(block.replace(path, run_dir), {})
+    printed = capsys.readouterr().out.splitlines()
+    readme = {s: [c[1:] for c in calls if c[0] == s] for s in (False, True)}
+    assert len(printed) == 6 and any(blocked for _, blocked in readme[True])
+    for shielded, flags in ((False, []), (True, ["--eval-shield"])):
+        calls.clear()
+        result = play(module("pspo_discrete.py").load(run_dir), 3, shielded)  # what --evaluate plays
+        assert [c[1:] for c in calls] == readme[shielded]
+        got = evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "3", *flags)
+        assert got["stdout"].strip() == evaluation_line(result, run_dir, shielded)
+        shown = [float(re.search(r"return (-?[\d.]+)", line).group(1)) for line in printed if f"={shielded} " in line]
+        assert shown == pytest.approx(result["returns"], abs=0.051)
+
+
+@SHARED_RUNS
+def test_predict_takes_one_observation_or_a_batch_and_draws_from_pi(blocking_continuous):
+    run_dir = blocking_continuous
+    agent = module("pspo_continuous.py").load(run_dir)
+    obs = np.stack([agent.make_env().reset(seed=s)[0] for s in range(5)]).astype(np.float32)
+    one = [agent.predict(o)[0] for o in obs]
+    batch, info = agent.predict(obs)
+    assert batch.shape == (5, 1) and one[0].shape == (1,) and info == {}
+    np.testing.assert_allclose(batch, np.stack(one), atol=1e-6)
+    # the mean action, clipped to [-3, 3], from the actor rebuilt here
+    actor = module("pspo_continuous.py").GaussianActor(1, agent.config["hidden"], agent.config["init_log_std"])
+    params = load_actor(run_dir, actor, 4)
+    mean, log_std = (np.asarray(x) for x in actor.apply(params, jnp.asarray(obs)))
+    np.testing.assert_allclose(batch, np.clip(mean, -3, 3), atol=1e-6)
+    shielded, info = agent.predict(obs, shielded=True)
+    assert shielded.shape == (5, 1) and info["blocked"].shape == (5,) and info["fallback"].shape == (5,)
+    free = ~info["blocked"]  # where the shield let the mean through, the shielded action is the mean
+    np.testing.assert_allclose(shielded[free], batch[free], atol=1e-6)
+    assert isinstance(agent.predict(obs[0], shielded=True)[1]["blocked"], bool)
+    # deterministic=False: N(mean, std) of the state, drawn afresh at every call
+    draws = agent.predict(np.repeat(obs[:1], 4000, axis=0), deterministic=False)[0][:, 0]
+    std = float(np.exp(log_std[0, 0]))
+    assert std < 1.0 and abs(mean[0, 0]) < 1.0  # a tiny run: clipping at +-3 leaves the draws as they are
+    assert np.mean(draws) == pytest.approx(mean[0, 0], abs=0.1 * std) and np.std(draws) == pytest.approx(std, rel=0.1)
+    assert not np.allclose(agent.predict(obs, deterministic=False)[0], agent.predict(obs, deterministic=False)[0])
+
+
+@SHARED_RUNS
+def test_load_refuses_in_one_line_what_evaluate_refuses(tmp_path, plain_discrete):
+    from shield.runs import ArgumentError
+
+    plain = plain_discrete
+    discrete, continuous = module("pspo_discrete.py"), module("pspo_continuous.py")
+    cases = [(lambda: discrete.load(str(tmp_path / "nowhere")), "load() ") ,
+             (lambda: continuous.load(plain), "is a run of pspo_discrete.py, not of pspo_continuous.py"),
+             (lambda: module("baselines/vpg_discrete.py").load(plain), "not of baselines/vpg_discrete.py"),
+             (lambda: discrete.load(plain).predict(np.zeros(4), shielded=True), "trained with --no-shield")]
+    for call, message in cases:
+        with pytest.raises(ArgumentError) as e:
+            call()
+        assert message in str(e.value) and "\n" not in str(e.value), str(e.value)
+    vpg = train(tmp_path, "baselines/vpg_discrete.py", epochs=1)
+    agent = module("baselines/vpg_discrete.py").load(vpg)
+    assert agent.predict(np.zeros(4))[0] in (0, 1)
+    with pytest.raises(ArgumentError, match="has no shield"):
+        agent.predict(np.zeros(4), shielded=True)
+
+
+def test_a_shield_with_failures_but_no_refit_is_fitted_at_the_end(tmp_path):
+    # no refit in 2 tiny epochs (--n-ss-update far beyond the episodes), yet failures: fitted at the end
+    run_dir = train(tmp_path, "pspo_discrete.py", "--epsilon", "0.5", "--n-ss-update", "100000")
+    metrics = open(os.path.join(run_dir, "metrics.csv")).read().splitlines()
+    header, last = metrics[0].split(","), metrics[-1].split(",")
+    assert int(last[header.index("shield_fits")]) == 0 and int(last[header.index("cumulative_failures")]) > 0
+    assert evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "2", "--eval-shield")["shield"] == "on"
+    # a run saved before this rule: its refusal names the real cause
+    from shield.adaptive import AdaptiveShield
+
+    shield = AdaptiveShield.load(os.path.join(run_dir, "shield.pkl"))
+    assert shield.n_fits == 1
+    shield.n_fits = 0
+    shield.save(os.path.join(run_dir, "shield.pkl"))
+    r = script("pspo_discrete.py", "--evaluate", run_dir, "--eval-shield")
+    assert r.returncode == 2 and "unsafe samples came before the first refit (fewer than --n-ss-update 100000" in r.stderr

@@ -9,10 +9,12 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 
 from shield import envs as shield_envs
 from shield.envs import EnvSpec, EnvSpecError, UnknownEnvError, check_env, register_env, resolve_env
@@ -207,6 +209,65 @@ def test_check_env_runs_the_constraint_on_real_observations(registry):
     env = gym.make("Counting-v0")
     first, _ = env.reset(seed=0)
     np.testing.assert_allclose([seen[0][k] for k in ("x", "x_dot", "theta", "theta_dot")], first, rtol=1e-6)
+
+
+def test_gymnasium_env_checker_passes_on_a_user_env(user_dir, registry, monkeypatch):
+    """`env.spec` of a user's safety-wrapped env rebuilds it, its constraint included."""
+    monkeypatch.syspath_prepend(str(user_dir))
+    monkeypatch.chdir(user_dir)
+    env = shield_envs.make_env("my_envs:Corridor-v0", verbose=False)
+    with warnings.catch_warnings():  # its advice (infinite bounds, a wrapped env), not failures
+        warnings.simplefilter("ignore")
+        gymnasium_check_env(env.unwrapped)  # the user's env itself, then the wrapped one
+        gymnasium_check_env(env)
+    rebuilt = env.spec.make()
+    assert isinstance(rebuilt, shield_envs.SafetyWrapper) and rebuilt.safety_spec is resolve_env("Corridor-v0")
+    assert rebuilt.penalty == -10.0
+
+
+PENDULUM_NAMES = ("cos_theta", "sin_theta", "theta_dot")
+
+
+def pendulum(penalty, gym_id="Pendulum-v1"):
+    return register_env(EnvSpec(gym_id, PENDULUM_NAMES, lambda o: abs(o["theta_dot"]) < 6.0, epsilon=0.9,
+                                n_ss_update=20, penalty=penalty, epochs=1, discrete=False))
+
+
+def test_a_penalty_that_failing_beats_is_warned_once(registry, capfd):
+    """Pendulum's reward is down to about -16 a step for 200 steps: failing at -50 beats carrying on,
+    and the first resolution of the id says so in one line on stderr, with both numbers; -3000 is
+    below any return of carrying on, and nothing is said."""
+    pendulum(-50.0)
+    env = shield_envs.make_env("Pendulum-v1", verbose=False)  # the run goes on
+    out, err = capfd.readouterr()
+    assert out == "" and err.count("\n") == 1, err
+    worst_reward = float(err.split("random steps, ")[1].split(",")[0])
+    worst_return = float(err.split("is not below ")[1].split(",")[0])
+    assert -16.3 < worst_reward < -5.0 and worst_return == pytest.approx(200 * worst_reward, rel=1e-3)
+    assert err.startswith("[shield] warning: Pendulum-v1: the EnvSpec's penalty -50 is not below ")
+    assert "seen in 200 random steps" in err and "200-step time limit" in err
+    assert "--penalty" in err and "in the EnvSpec" in err
+    env.close()
+    resolve_env("Pendulum-v1")  # checked once per process
+    assert capfd.readouterr().err == ""
+    pendulum(-3000.0)  # registering again checks again
+    resolve_env("Pendulum-v1")
+    assert capfd.readouterr() == ("", "")
+
+
+def test_penalty_check_without_negative_rewards_or_a_time_limit(registry, capfd):
+    gym.register("Counting-v0", entry_point="gymnasium.envs.classic_control:CartPoleEnv", max_episode_steps=50)
+    names = ("x", "x_dot", "theta", "theta_dot")
+    check_env(valid(gym_id="Counting-v0", obs_names=names, is_safe=lambda o: True, penalty=-0.5))
+    assert capfd.readouterr().err == ""  # a reward of 1 a step: any negative penalty is below carrying on
+    check_env(valid(gym_id="Counting-v0", obs_names=names, is_safe=lambda o: True, penalty=0.0))
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and "the EnvSpec's penalty 0 is not below 0.0" in err, err
+    assert "no reward seen in 200 random steps is negative" in err
+    # Without a time limit, negative rewards bound nothing: no estimate, no line.
+    gym.register("PendulumForever-v0", entry_point="gymnasium.envs.classic_control.pendulum:PendulumEnv")
+    check_env(pendulum(-50.0, "PendulumForever-v0"))
+    assert capfd.readouterr().err == ""
 
 
 def test_constraint_failing_in_training_stops_with_one_line(user_dir):
