@@ -39,8 +39,8 @@ import optax
 from flax import serialization
 from flax.training.train_state import TrainState
 
-from shield import (AdaptiveShield, EnvSpecError, evaluate_episodes, failures_after, forest_predict, make_vector_env,
-                    resolve_env, step_outcome)
+from shield import (AdaptiveShield, EnvSpecError, evaluate_episodes, failures_after, forest_predict,
+                    load_initial_shield, make_vector_env, resolve_env, step_outcome)
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
                          require, to_host)
@@ -153,6 +153,10 @@ class Args:
     """beyond the paper: "background" fits the forest on another thread while collection goes on (sklearn
     builds trees without the GIL); each fit takes effect at the next refit or at the end of its epoch,
     steps fixed in advance, so runs stay reproducible (but differ from "paper", where it takes effect at once)"""
+    shield_init: Annotated[Optional[str], DESCRIBED] = None
+    """beyond the paper, prior knowledge (not for the Table 2 comparison): an earlier run's directory or shield.pkl
+    of the same env and shield kind; its memory starts this run's shield, fitted before the first step, so that
+    the shield blocks from the start"""
 
     # Evaluation and output
     eval_every: int = 10
@@ -220,6 +224,12 @@ def validate(args: Args):
     require(np.isfinite(args.fallback_penalty) and args.fallback_penalty >= 0, "--fallback-penalty must be >= 0")
     require(np.isfinite(args.penalty), f"--penalty must be finite, got {args.penalty}")
     require(-10.0 <= args.init_log_std <= 2.0, f"--init-log-std must be in [-10, 2], got {args.init_log_std}")
+    if args.shield_init is not None and args.evaluate is None and args.resume is None:  # main() reads it again
+        require(args.shield, "--shield-init starts the shield: not with --no-shield")
+        try:
+            load_initial_shield(args.shield_init, spec, False)
+        except ValueError as e:
+            raise ArgumentError(f"--shield-init: {e}")
     if args.evaluate is None:
         check_output_dir(args.output_dir)
     return spec
@@ -401,6 +411,18 @@ def minibatch_scan(state, data, key, epochs, num_minibatches, step):
     return state, key, jax.tree.map(jnp.mean, metrics)
 
 
+def make_shield(args: Args, spec, obs_dim: int, action_dim: int, fresh: bool) -> AdaptiveShield:
+    """The adaptive shield SS (Section 4.1), empty. beyond the paper (--shield-init): a fresh run's starts from an
+    earlier run's memory and is fitted before the first step."""
+    shield = AdaptiveShield(obs_dim, action_dim=action_dim, epsilon=args.epsilon, n_estimators=args.shield_trees,
+                            memory_cap=args.shield_memory, seed=args.seed, max_depth=args.shield_max_depth,
+                            feature_names=list(spec.obs_names), label_horizon=args.label_horizon)
+    if args.shield_init is not None and fresh:
+        shield.inherit(load_initial_shield(args.shield_init, spec, shield.binary_actions))
+        shield.fit()
+    return shield
+
+
 def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
     if args.evaluate is None:  # --evaluate RUN_DIR writes nothing
@@ -418,9 +440,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     low = jnp.asarray(envs.single_action_space.low, jnp.float32)
     high = jnp.asarray(envs.single_action_space.high, jnp.float32)
     eval_envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False) if args.eval_every else None
-    shield = AdaptiveShield(obs_dim, action_dim=action_dim, epsilon=args.epsilon, n_estimators=args.shield_trees,
-                            memory_cap=args.shield_memory, seed=args.seed, max_depth=args.shield_max_depth,
-                            feature_names=list(spec.obs_names), label_horizon=args.label_horizon)
+    shield = make_shield(args, spec, obs_dim, action_dim, fresh=checkpoint is None and args.evaluate is None)
 
     # -- Networks --------------------------------------------------------------------------------
     actor = GaussianActor(action_dim, args.hidden, args.init_log_std)

@@ -28,7 +28,7 @@ from flax import serialization
 from flax.training.train_state import TrainState
 
 from shield import (AdaptiveShield, EnvSpecError, all_action_rows, evaluate_episodes, failures_after, forest_predict,
-                    make_vector_env, resolve_env, step_outcome)
+                    load_initial_shield, make_vector_env, resolve_env, step_outcome)
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
                          require, to_host)
@@ -141,6 +141,10 @@ class Args:
     """beyond the paper: "background" fits the forest on another thread while collection goes on (sklearn
     builds trees without the GIL); each fit takes effect at the next refit or at the end of its epoch,
     steps fixed in advance, so runs stay reproducible (but differ from "paper", where it takes effect at once)"""
+    shield_init: Annotated[Optional[str], DESCRIBED] = None
+    """beyond the paper, prior knowledge (not for the Table 2 comparison): an earlier run's directory or shield.pkl
+    of the same env and shield kind; its memory starts this run's shield, fitted before the first step, so that
+    the shield blocks from the start"""
 
     # Evaluation and output
     eval_every: int = 10
@@ -206,6 +210,12 @@ def validate(args: Args):
     require(np.isfinite(args.penalty), f"--penalty must be a finite number, got {args.penalty}")
     require(args.ent_coef >= 0, "--ent-coef must be >= 0")
     require(np.isfinite(args.fallback_penalty) and args.fallback_penalty >= 0, "--fallback-penalty must be >= 0")
+    if args.shield_init is not None and args.evaluate is None and args.resume is None:  # main() reads it again
+        require(args.shield, "--shield-init starts the shield: not with --no-shield")
+        try:
+            load_initial_shield(args.shield_init, spec, args.discrete_shield == "binary")
+        except ValueError as e:
+            raise ArgumentError(f"--shield-init: {e}")
     if args.evaluate is None:
         check_output_dir(args.output_dir)
     return spec
@@ -326,6 +336,19 @@ def minibatch_scan(state, data, key, epochs, num_minibatches, step):
     return state, key, jax.tree.map(jnp.mean, metrics)
 
 
+def make_shield(args: Args, spec, obs_dim: int, n_actions: int, fresh: bool) -> AdaptiveShield:
+    """The adaptive shield SS (Section 4.1), empty. beyond the paper (--shield-init): a fresh run's starts from an
+    earlier run's memory and is fitted before the first step."""
+    shield = AdaptiveShield(obs_dim, n_actions=n_actions, epsilon=args.epsilon, n_estimators=args.shield_trees,
+                            memory_cap=args.shield_memory, seed=args.seed, max_depth=args.shield_max_depth,
+                            feature_names=list(spec.obs_names), binary_actions=args.discrete_shield == "binary",
+                            label_horizon=args.label_horizon)
+    if args.shield_init is not None and fresh:
+        shield.inherit(load_initial_shield(args.shield_init, spec, shield.binary_actions))
+        shield.fit()
+    return shield
+
+
 def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     resolve_env(args.env_id)  # says in one line when a paper id maps to its gymnasium 1.x successor
     if args.evaluate is None:  # --evaluate RUN_DIR writes nothing
@@ -341,10 +364,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     obs_dim = envs.single_observation_space.shape[0]
     n_actions = int(envs.single_action_space.n)
     eval_envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False) if args.eval_every else None
-    shield = AdaptiveShield(obs_dim, n_actions=n_actions, epsilon=args.epsilon, n_estimators=args.shield_trees,
-                            memory_cap=args.shield_memory, seed=args.seed, max_depth=args.shield_max_depth,
-                            feature_names=list(spec.obs_names), binary_actions=args.discrete_shield == "binary",
-                            label_horizon=args.label_horizon)
+    shield = make_shield(args, spec, obs_dim, n_actions, fresh=checkpoint is None and args.evaluate is None)
 
     # -- Networks --------------------------------------------------------------------------------
     actor = MLP(n_actions, args.hidden, head_scale=0.01)

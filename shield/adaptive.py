@@ -137,9 +137,16 @@ class AdaptiveShield:
         """Add a batch of executed (s, a) with their labels (Algo 1 lines 20 and 24)."""
         x = self.features(obs, actions)
         unsafe = np.asarray(unsafe, bool).reshape(-1)
+        labels = np.zeros(len(x), np.int64)
+        labels[unsafe] = np.asarray(actions).reshape(-1)[unsafe].astype(np.int64) + 1 if self.relabel else 1
+        self._add_rows(x, labels)
+
+    def _add_rows(self, x, labels) -> None:
+        """Feature rows with their labels (0 safe) into the memory: every unsafe row, the safe ones
+        through the reservoir."""
+        unsafe = labels > 0
         if unsafe.any():
-            xu = x[unsafe]
-            yu = np.asarray(actions).reshape(-1)[unsafe].astype(np.int64) + 1 if self.relabel else np.ones(len(xu), np.int64)
+            xu, yu = x[unsafe], labels[unsafe]
             need = self._n_unsafe + len(xu)
             if need > len(self._unsafe_x):
                 size = max(need, 2 * len(self._unsafe_x))
@@ -157,6 +164,15 @@ class AdaptiveShield:
             keep = slot < self.memory_cap
             self._safe_x[slot[keep]] = xs[keep]
             self._safe_seen += len(xs)
+
+    def inherit(self, other: "AdaptiveShield") -> None:
+        """beyond the paper (--shield-init): take an earlier run's memory as if this run had recorded it, so
+        that the next fit (the scripts fit at once) blocks from the first step; this shield's reservoir
+        size, seed, trees and epsilon stay its own. `other` must be a shield of the same features."""
+        if (other.feature_names, other.relabel) != (self.feature_names, self.relabel):
+            raise ValueError(f"its features {other.feature_names} ({'relabeled' if other.relabel else 'binary'} labels) "
+                             f"are not this shield's {self.feature_names} ({'relabeled' if self.relabel else 'binary'})")
+        self._add_rows(*other.memory())
 
     def record_steps(self, obs, actions, failed, dones) -> None:
         """Add a time-major block of executed steps, (T, E, ...) arrays, in the order they happened.
@@ -353,3 +369,32 @@ class AdaptiveShield:
         if not isinstance(shield, cls):
             raise TypeError(f"{path} does not hold an AdaptiveShield")
         return shield
+
+
+def load_initial_shield(path: str, spec, binary_actions: bool = False) -> AdaptiveShield:
+    """beyond the paper (--shield-init PATH, a run directory or its shield.pkl): an earlier run's saved
+    shield, refused in one line (ValueError) where it cannot start a shield of `spec`'s env (an EnvSpec)."""
+    import os
+
+    import gymnasium as gym
+
+    file = os.path.join(path, "shield.pkl") if os.path.isdir(path) else path
+    if not os.path.isfile(file):
+        raise ValueError(f"{path!r} is neither a shield.pkl nor a run directory holding one")
+    try:
+        other = AdaptiveShield.load(file)
+    except Exception as e:  # any unpickling failure means the same thing to the user
+        raise ValueError(f"cannot read {file!r}: {type(e).__name__}: {e}") from None
+    env = gym.make(spec.gym_id)
+    space = env.action_space
+    env.close()
+    actions = int(space.n) if spec.discrete else int(space.shape[0])
+    kind = ("relabeled discrete" if not binary_actions else "binary discrete") if spec.discrete else "continuous"
+    other_kind = ("relabeled discrete" if other.relabel else "binary discrete") if other.discrete else "continuous"
+    other_actions = other.n_actions if other.discrete else other.action_dim
+    if (other_kind, other.feature_names[:other.obs_dim], other_actions) != (kind, list(spec.obs_names), actions):
+        raise ValueError(f"{file!r} holds a {other_kind} shield over {other.feature_names}, not a {kind} shield of "
+                         f"{spec.gym_id} ({list(spec.obs_names)}, {actions} actions)")
+    if other.n_unsafe == 0:
+        raise ValueError(f"{file!r} holds no failure: it would block nothing")
+    return other

@@ -214,3 +214,56 @@ def test_variant_sets_its_options_and_explicit_flags_override(module, script, en
                                                          "--label-horizon", "1", "--output-dir", str(tmp_path)])[0]
     assert mixed.epsilon == 0.6 and mixed.label_horizon == 1
     assert mixed.substitute_update == module.VARIANTS["plus"]["substitute_update"]
+
+
+# -- --shield-init: a shield that starts from an earlier run's memory --------------------------------
+def test_inherit_takes_every_row_of_the_earlier_memory_and_the_fit_blocks_at_once():
+    earlier = AdaptiveShield(2, n_actions=2, epsilon=0.5, n_estimators=5, memory_cap=100, seed=3, feature_names=["a", "b"])
+    obs = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [3.0, 3.0]], np.float32)
+    earlier.record(obs, np.array([0, 1, 1, 0]), np.array([False, True, False, True]))  # unsafe: (1, a1), (3, a0)
+    shield = AdaptiveShield(2, n_actions=2, epsilon=0.5, n_estimators=5, memory_cap=100, seed=9, feature_names=["a", "b"])
+    assert shield.allowed(obs, np.zeros(4, int)).all()  # an empty shield allows everything
+    shield.inherit(earlier)
+    x, y = shield.memory()
+    np.testing.assert_array_equal(x, obs[[0, 2, 1, 3]])  # the safe rows in order, then the unsafe ones
+    np.testing.assert_array_equal(y, [0, 0, 2, 1])  # relabeling: label = action + 1
+    assert shield.n_unsafe == 2 and shield.has_new_unsafe and shield.seed == 9
+    shield.fit()
+    assert not shield.allowed(obs[3:], np.array([0]))[0] and not shield.has_new_unsafe
+    binary = AdaptiveShield(2, n_actions=2, binary_actions=True, feature_names=["a", "b"])
+    with pytest.raises(ValueError, match="features"):
+        binary.inherit(earlier)
+
+
+@pytest.mark.parametrize("script", ["pspo_discrete.py", "pspo_continuous.py"])
+def test_shield_init_blocks_from_the_first_step_and_bad_paths_get_one_line(script, tmp_path):
+    import csv
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    tiny = ["--epochs", "1", "--steps-per-epoch", "320", "--eval-every", "0", "--quiet", "--epsilon", "0.5"]
+    run = lambda out, *flags: subprocess.run([sys.executable, os.path.join(root, script), *tiny, "--output-dir",
+                                              str(tmp_path / out), *flags], capture_output=True, text=True, timeout=300)
+    assert run("earlier", "--n-ss-update", "3").returncode == 0
+    (earlier,) = [str(p) for p in (tmp_path / "earlier").iterdir()]
+    rows = {}
+    for out, flags in (("fresh", []), ("init", ["--shield-init", earlier])):
+        assert run(out, *flags).returncode == 0  # the Table 1 N_ss_update: no refit in this short epoch
+        (d,) = (tmp_path / out).iterdir()
+        rows[out] = list(csv.DictReader(open(d / "metrics.csv")))[0]
+    unsafe_before = int(list(csv.DictReader(open(os.path.join(earlier, "metrics.csv"))))[-1]["shield_unsafe_samples"])
+    assert rows["fresh"]["shield_fits"] == "0" and rows["fresh"]["blocked_candidates"] == "0"
+    assert rows["init"]["shield_fits"] == "1" and int(rows["init"]["blocked_candidates"]) > 0
+    assert int(rows["init"]["shield_unsafe_samples"]) >= unsafe_before > 0
+    other = "pspo_continuous.py" if script == "pspo_discrete.py" else "pspo_discrete.py"
+    wrong = [p for p in tmp_path.iterdir()]
+    for flags, message in ((["--shield-init", str(tmp_path / "nowhere")], "neither a shield.pkl nor a run directory"),
+                           (["--shield-init", earlier, "--no-shield"], "not with --no-shield")):
+        r = run("bad", *flags)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
+    r = subprocess.run([sys.executable, os.path.join(root, other), "--shield-init", earlier, "--output-dir",
+                        str(tmp_path / "bad")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "holds a" in r.stderr, r.stderr
+    assert sorted(tmp_path.iterdir()) == sorted(wrong)  # nothing written
