@@ -93,7 +93,7 @@ RESERVED = {"env-id", "seed", "output-dir", "resume", "epochs", "steps-per-epoch
 # Short names in cell tags; any other flag appears under its own name.
 ABBREV = {"epsilon": "eps", "penalty": "pen", "n-ss-update": "nss", "n-max-samp": "nmax", "num-envs": "envs",
           "shield-trees": "trees", "shield-memory": "mem", "shield-max-depth": "depth",
-          "shield-fit": "fit"}
+          "shield-fit": "fit", "shield-init": "init"}
 
 EXIT_BUSY = 75  # some runs were left to the process holding their lock (EX_TEMPFAIL)
 COMMANDS_LOG, REQUEST, LOG, LOCK, CHECKPOINT = "grid_commands.jsonl", "grid.json", "log.txt", ".lock", "checkpoint.pkl"
