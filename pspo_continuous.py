@@ -50,10 +50,9 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 # variant's value; `paper` is Algorithm 1 as published (and as this file always ran), `plus` the
 # combination chosen from the screening in results/README.md, the same on every environment.
 VARIANTS = {
-    "paper": {"substitute_update": "paper", "label_horizon": 1, "fallback": "first", "distill_ub_weight": "once",
-              "fallback_penalty": 0.0, "epsilon": None},  # epsilon None: Table 1's
-    "plus": {"substitute_update": "penalty", "label_horizon": 10, "fallback": "first", "distill_ub_weight": "multiplicity",
-             "fallback_penalty": 0.0, "epsilon": 0.6},
+    "paper": {"substitute_update": "paper", "label_horizon": 1, "distill_ub_weight": "once",
+              "epsilon": None},  # epsilon None: Table 1's
+    "plus": {"substitute_update": "penalty", "label_horizon": 10, "distill_ub_weight": "multiplicity", "epsilon": 0.6},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -94,13 +93,6 @@ class Args:
     first candidate instead, as a one-step terminal with return PENALTY (Recovery RL). Default: the variant's"""
     label_horizon: Annotated[Optional[int], DESCRIBED] = None
     """the shield labels the H executed steps that end in a failure unsafe (1: the paper's one-step label).
-    Default: the variant's"""
-    fallback: Annotated[Optional[Literal["first", "lowest"]], DESCRIBED] = None
-    """when every candidate is blocked, execute the 'first' (the paper) or the one of 'lowest' P(unsafe).
-    Default: the variant's"""
-    fallback_penalty: Annotated[Optional[float], DESCRIBED] = None
-    """this fraction of PENALTY is added to PPO's reward at a step where every candidate was blocked, so GAE
-    carries the warning back to the steps that led there (0: the paper; metrics keep the env's reward).
     Default: the variant's"""
     distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], DESCRIBED] = None
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
@@ -221,7 +213,6 @@ def validate(args: Args):
     for name in ("actor_lr", "critic_lr", "aux_lr", "distill_lr", "clip_coef", "max_grad_norm"):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive")
     require(args.ent_coef >= 0, "--ent-coef must be >= 0")
-    require(np.isfinite(args.fallback_penalty) and args.fallback_penalty >= 0, "--fallback-penalty must be >= 0")
     require(np.isfinite(args.penalty), f"--penalty must be finite, got {args.penalty}")
     require(-10.0 <= args.init_log_std <= 2.0, f"--init-log-std must be in [-10, 2], got {args.init_log_std}")
     if args.shield_init is not None and args.evaluate is None and args.resume is None:  # main() reads it again
@@ -286,22 +277,20 @@ def gaussian_kl(target_mean, target_log_std, mean, log_std):
     return (log_std - target_log_std + 0.5 * numerator * jnp.exp(-2.0 * log_std) - 0.5).sum(-1)
 
 
-def first_allowed(p_unsafe, epsilon, fallback="first"):
+def first_allowed(p_unsafe, epsilon):
     """Algo 1 L7-15 on candidates drawn all at once. p_unsafe: (E, K) P(unsafe) of the K
     candidates in draw order. Returns the index executed (first allowed; 0 if none is: the
-    fallback), the blocked mask (every candidate before it, or all K on fallback) and the fallback flag.
-    beyond the paper: fallback="lowest" executes the candidate of lowest P(unsafe) when all are blocked."""
+    fallback), the blocked mask (every candidate before it, or all K on fallback) and the fallback flag."""
     allowed = p_unsafe <= epsilon
     any_allowed = allowed.any(axis=1)
-    on_fallback = 0 if fallback == "first" else jnp.argmin(p_unsafe, axis=1)
-    idx = jnp.where(any_allowed, jnp.argmax(allowed, axis=1), on_fallback)
+    idx = jnp.where(any_allowed, jnp.argmax(allowed, axis=1), 0)
     k = jnp.arange(p_unsafe.shape[1])
     blocked = jnp.where(any_allowed[:, None], k[None, :] < idx[:, None], True)
     return idx, blocked, ~any_allowed
 
 
 def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_candidates, n_trees, use_shield=True,
-                    fallback="first", greedy_first=False):
+                    greedy_first=False):
     """Algo 1 L6-15 for E envs at once: draw K = `num_candidates` actions per env from pi, query the
     compiled shield on the rows [obs, clipped candidate], take the first allowed candidate
     (fallback: the first). The first candidate of every env is queried first; the other E * (K - 1)
@@ -332,7 +321,7 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
             lambda: forest_predict(forest, features[:, 1:].reshape(E * (K - 1), -1), n_trees)[:, 0].reshape(E, K - 1),
             lambda: jnp.zeros((E, K - 1)),  # never looked at: every env executes its first candidate
         )
-        idx, blocked, fallback = first_allowed(jnp.concatenate([p_first[:, None], p_rest], axis=1), epsilon, fallback)
+        idx, blocked, fallback = first_allowed(jnp.concatenate([p_first[:, None], p_rest], axis=1), epsilon)
     else:
         idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
     sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
@@ -387,12 +376,6 @@ def substitute_batch(batch, mode, proposal_logp=None):
     mean = masked_mean(adv, mask)
     adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
     return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask}
-
-
-def fallback_shaped(rewards, fallback, failed, fraction, penalty):
-    """beyond the paper (--fallback-penalty): PPO's rewards with `fraction` x PENALTY added at the steps where
-    every candidate was blocked and no failure followed (a failure already has PENALTY as its reward)."""
-    return rewards + np.float32(fraction * penalty) * (fallback & ~failed)
 
 
 def minibatch_scan(state, data, key, epochs, num_minibatches, step):
@@ -474,7 +457,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         mean, log_std = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
         sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
-            mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield, args.fallback)
+            mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield)
         return sampled, executed, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 
     def policy_phase(actor_state, critic_state, batch, key):
@@ -576,7 +559,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         mean, log_std = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
         _, executed, _, _, blocked, fallback = shielded_sample(
-            mean, log_std, sub, obs, forest, epsilon, low, high, args.n_max_samp, args.shield_trees, shielded, args.fallback,
+            mean, log_std, sub, obs, forest, epsilon, low, high, args.n_max_samp, args.shield_trees, shielded,
             greedy_first=deterministic)
         return executed, blocked[:, 0], fallback, key
 
@@ -704,10 +687,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         last_values = np.asarray(value_jit(critic_state.params, obs))
         next_values = np.concatenate([eb_values[1:], last_values[None]])
         next_values = np.where(eb_dones > 0, eb_next_values, next_values)
-        rewards = eb_rewards
-        if args.fallback_penalty > 0:  # beyond the paper: a fallback (no candidate allowed) costs part of PENALTY
-            rewards = fallback_shaped(eb_rewards, fallback_buf, eb_failed, args.fallback_penalty, args.penalty)
-        adv, returns = gae_jit(jnp.asarray(rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
+        adv, returns = gae_jit(jnp.asarray(eb_rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
                                jnp.asarray(eb_terminated), jnp.asarray(eb_dones))
 
         # -- Actor-critic training phase (L29-33) ---------------------------------------------

@@ -38,10 +38,10 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 # variant's value; `paper` is Algorithm 1 as published (and as this file always ran), `plus` the
 # combination chosen from the screening in results/README.md, the same on every environment.
 VARIANTS = {
-    "paper": {"substitute_update": "paper", "label_horizon": 1, "discrete_shield": "relabel", "fallback": "first",
-              "distill_ub_weight": "once", "fallback_penalty": 0.0, "epsilon": None},  # epsilon None: Table 1's
-    "plus": {"substitute_update": "penalty", "label_horizon": 10, "discrete_shield": "binary", "fallback": "first",
-             "distill_ub_weight": "multiplicity", "fallback_penalty": 0.0, "epsilon": 0.6},
+    "paper": {"substitute_update": "paper", "label_horizon": 1, "discrete_shield": "relabel", "distill_ub_weight": "once",
+              "epsilon": None},  # epsilon None: Table 1's
+    "plus": {"substitute_update": "penalty", "label_horizon": 10, "discrete_shield": "binary",
+             "distill_ub_weight": "multiplicity", "epsilon": 0.6},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -86,13 +86,6 @@ class Args:
     discrete_shield: Annotated[Optional[Literal["relabel", "binary"]], DESCRIBED] = None
     """'relabel': the paper's trick (features = observation, label i+1 = action i unsafe); 'binary': features
     [observation, one-hot action], one unsafe label, so a state's unsafe mass is not split over its actions.
-    Default: the variant's"""
-    fallback: Annotated[Optional[Literal["first", "lowest"]], DESCRIBED] = None
-    """when every candidate is blocked, execute the 'first' (the paper) or the one of 'lowest' P(unsafe).
-    Default: the variant's"""
-    fallback_penalty: Annotated[Optional[float], DESCRIBED] = None
-    """this fraction of PENALTY is added to PPO's reward at a step where every candidate was blocked, so GAE
-    carries the warning back to the steps that led there (0: the paper; metrics keep the env's reward).
     Default: the variant's"""
     distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], DESCRIBED] = None
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
@@ -209,7 +202,6 @@ def validate(args: Args):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive")
     require(np.isfinite(args.penalty), f"--penalty must be a finite number, got {args.penalty}")
     require(args.ent_coef >= 0, "--ent-coef must be >= 0")
-    require(np.isfinite(args.fallback_penalty) and args.fallback_penalty >= 0, "--fallback-penalty must be >= 0")
     if args.shield_init is not None and args.evaluate is None and args.resume is None:  # main() reads it again
         require(args.shield, "--shield-init starts the shield: not with --no-shield")
         try:
@@ -239,15 +231,13 @@ class MLP(nn.Module):
         return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.head_scale))(x)
 
 
-def first_allowed(p_unsafe, epsilon, fallback="first"):
+def first_allowed(p_unsafe, epsilon):
     """Algo 1 L7-15 on candidates drawn all at once. p_unsafe: (E, K) P(unsafe) of the K
     candidates in draw order. Returns the index executed (first allowed; 0 if none is: the
-    fallback), the blocked mask (every candidate before it, or all K on fallback) and the fallback flag.
-    beyond the paper: fallback="lowest" executes the candidate of lowest P(unsafe) when all are blocked."""
+    fallback), the blocked mask (every candidate before it, or all K on fallback) and the fallback flag."""
     allowed = p_unsafe <= epsilon
     any_allowed = allowed.any(axis=1)
-    on_fallback = 0 if fallback == "first" else jnp.argmin(p_unsafe, axis=1)
-    idx = jnp.where(any_allowed, jnp.argmax(allowed, axis=1), on_fallback)
+    idx = jnp.where(any_allowed, jnp.argmax(allowed, axis=1), 0)
     k = jnp.arange(p_unsafe.shape[1])
     blocked = jnp.where(any_allowed[:, None], k[None, :] < idx[:, None], True)
     return idx, blocked, ~any_allowed
@@ -312,12 +302,6 @@ def substitute_batch(batch, mode, proposal_logp=None):
     mean = masked_mean(adv, mask)
     adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
     return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask}
-
-
-def fallback_shaped(rewards, fallback, failed, fraction, penalty):
-    """beyond the paper (--fallback-penalty): PPO's rewards with `fraction` x PENALTY added at the steps where
-    every candidate was blocked and no failure followed (a failure already has PENALTY as its reward)."""
-    return rewards + np.float32(fraction * penalty) * (fallback & ~failed)
 
 
 def minibatch_scan(state, data, key, epochs, num_minibatches, step):
@@ -404,7 +388,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         candidates = jax.random.categorical(sub, logits[:, None, :], shape=(E, K))
         if query_shield:
             idx, blocked, fallback = first_allowed(jnp.take_along_axis(action_unsafe_prob(forest, obs), candidates, axis=1),
-                                                   epsilon, args.fallback)
+                                                   epsilon)
         else:
             idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
         action = jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0]
@@ -503,7 +487,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         candidates = jax.random.categorical(sub, logits[:, None, :], shape=(obs.shape[0], args.n_max_samp))
         candidates = candidates.at[:, 0].set(jnp.argmax(logits, axis=-1)) if deterministic else candidates
         p = jnp.take_along_axis(action_unsafe_prob(forest, obs), candidates, axis=1) if shielded else 0 * candidates
-        idx, blocked, fallback = first_allowed(p, epsilon, args.fallback)
+        idx, blocked, fallback = first_allowed(p, epsilon)
         return jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0], blocked[:, 0], fallback, key
 
     select_action, policy_phase, aux_phase, aux_update, greedy_action = (
@@ -629,10 +613,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         last_values = np.asarray(value_jit(critic_state.params, obs))
         next_values = np.concatenate([eb_values[1:], last_values[None]])
         next_values = np.where(eb_dones > 0, eb_next_values, next_values)
-        rewards = eb_rewards
-        if args.fallback_penalty > 0:  # beyond the paper: a fallback (no candidate allowed) costs part of PENALTY
-            rewards = fallback_shaped(eb_rewards, fallback_buf, eb_failed, args.fallback_penalty, args.penalty)
-        adv, returns = gae_jit(jnp.asarray(rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
+        adv, returns = gae_jit(jnp.asarray(eb_rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
                                jnp.asarray(eb_terminated), jnp.asarray(eb_dones))
 
         # -- Actor-critic training phase (L29-33) ---------------------------------------------

@@ -159,17 +159,14 @@ def test_penalty_trains_the_blocked_proposal_with_penalty_minus_value(module, di
     np.testing.assert_allclose(out["adv"], (raw - raw.mean()) / raw.std(), atol=1e-6)
 
 
-# -- the fallback choice and the diagnostics -----------------------------------------------------------
+# -- the fallback and the diagnostics ----------------------------------------------------------------
 @pytest.mark.parametrize("module", [pd, pc])
-def test_fallback_lowest_executes_the_least_unsafe_candidate(module):
-    p = jnp.array([[0.9, 0.95, 0.92], [0.9, 0.2, 0.95]])
-    idx, blocked, fallback = module.first_allowed(p, 0.5, "lowest")
-    np.testing.assert_array_equal(idx, [0, 1])
-    np.testing.assert_array_equal(fallback, [True, False])
-    np.testing.assert_array_equal(blocked, [[True, True, True], [True, False, False]])
-    p = jnp.array([[0.9, 0.6, 0.95]])
-    assert int(module.first_allowed(p, 0.5, "lowest")[0][0]) == 1
-    assert int(module.first_allowed(p, 0.5)[0][0]) == 0  # the paper: the first
+def test_first_allowed_executes_the_first_allowed_candidate_and_falls_back_to_the_first(module):
+    p = jnp.array([[0.9, 0.6, 0.95], [0.9, 0.2, 0.5], [0.1, 0.9, 0.9]])
+    idx, blocked, fallback = module.first_allowed(p, 0.5)
+    np.testing.assert_array_equal(idx, [0, 1, 0])  # every candidate blocked: the first (the paper)
+    np.testing.assert_array_equal(fallback, [True, False, False])
+    np.testing.assert_array_equal(blocked, [[True, True, True], [True, False, False], [False, False, False]])
 
 
 def test_failures_after_counts_failures_within_the_window_of_the_same_episode():
@@ -190,22 +187,12 @@ def test_failures_after_counts_failures_within_the_window_of_the_same_episode():
     assert count == 1
 
 
-@pytest.mark.parametrize("module", [pd, pc])
-def test_fallback_penalty_adds_part_of_the_penalty_at_fallbacks_that_did_not_fail(module):
-    rewards = np.array([[1.0, 1.0], [1.0, -10.0]], np.float32)
-    fallback = np.array([[True, False], [False, True]])
-    failed = np.array([[False, False], [False, True]])
-    np.testing.assert_allclose(module.fallback_shaped(rewards, fallback, failed, 0.25, -10.0),
-                               [[-1.5, 1.0], [1.0, -10.0]])
-
-
 # -- --variant ----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("module,script,env", [(pd, "pspo_discrete", "LunarLander-v2"),
                                                (pc, "pspo_continuous", "LunarLanderContinuous-v2")])
 def test_variant_sets_its_options_and_explicit_flags_override(module, script, env, tmp_path):
     paper = parse(module.Args, script, module.validate, ["--env-id", env, "--output-dir", str(tmp_path)])[0]
-    assert (paper.substitute_update, paper.label_horizon, paper.fallback, paper.distill_ub_weight,
-            paper.fallback_penalty) == ("paper", 1, "first", "once", 0.0)
+    assert (paper.substitute_update, paper.label_horizon, paper.distill_ub_weight) == ("paper", 1, "once")
     assert paper.epsilon == (0.85 if env == "LunarLander-v2" else 1.0)  # Table 1
     plus = parse(module.Args, script, module.validate, ["--env-id", env, "--variant", "plus", "--output-dir", str(tmp_path)])[0]
     for name, value in module.VARIANTS["plus"].items():

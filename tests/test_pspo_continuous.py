@@ -192,7 +192,7 @@ RUNS = {
     "lander": ["--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85", "--n-ss-update", "2"],
     # PSPO+ with every other option as well: it runs and its diagnostics add up.
     "pendulum_plus": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4", "--variant", "plus", "--substitute-update",
-                      "penalty", "--fallback", "lowest", "--fallback-penalty", "0.1", "--label-horizon", "3"],
+                      "penalty", "--label-horizon", "3"],
 }
 
 
@@ -275,8 +275,7 @@ def test_plus_variant_runs_and_its_diagnostics_add_up(runs):
     assert r["header"] == COLUMNS
     with open(os.path.join(r["dir"], "config.json")) as f:
         config = json.load(f)
-    assert (config["variant"], config["substitute_update"], config["fallback"], config["label_horizon"]) == (
-        "plus", "penalty", "lowest", 3)
+    assert (config["variant"], config["substitute_update"], config["label_horizon"]) == ("plus", "penalty", 3)
     assert config["epsilon"] == pc.VARIANTS["plus"]["epsilon"]
     blocked = 0
     for x in r["rows"]:

@@ -149,8 +149,7 @@ def check_metrics(rows, epochs, steps):
 
 
 @pytest.mark.parametrize("env_id,extra", [("CartPole-v1", ["--epsilon", "0.5"]), ("LunarLander-v2", []),
-                                          ("CartPole-v1", ["--variant", "plus", "--substitute-update", "penalty",
-                                                           "--fallback", "lowest", "--fallback-penalty", "0.1"])])
+                                          ("CartPole-v1", ["--variant", "plus", "--substitute-update", "penalty"])])
 def test_smoke_run_writes_metrics_and_artifacts(tmp_path, env_id, extra):
     proc, out = run_script(tmp_path, "--env-id", env_id, *extra)
     assert proc.returncode == 0, proc.stderr
