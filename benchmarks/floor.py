@@ -4,25 +4,16 @@ makes of PPO's Table 2 failures.
     python benchmarks/floor.py                                   # the four paper envs -> results/floor.json
     python benchmarks/floor.py --envs LunarLander-v3 --seeds 20 --out /tmp/floor.json
 
-Method. For each reset seed s = 0..N-1 (`env.reset(seed=s)`) we search for an action sequence that ends the
-episode (a native termination, e.g. a lander crash or rest, or the time limit) without a Table 1 violation;
-the seed is *saved* if one is found. A saved sequence is then replayed through `shield.make_env` (the
-training scripts' safety wrapper) and counts only if `info["unsafe"]` never fires there. The unsaved share is
-an UPPER bound on the unavoidable share (a search that fails proves nothing); no lower bound is claimed.
-- Pole envs: one linear state-feedback controller (CartPole: bang-bang on a linear score; InvertedPendulum: a
-  PD/LQR-style force), measured on every seed, not assumed.
-- Landers: first a family of closed-loop pilots (gymnasium's `heuristic` rewritten with corridor gains), then a
-  beam search over action blocks scored by the corridor margin. Box2D worlds cannot be copied, so every node is
-  replayed from the seed (LunarLander is deterministic given the seed and the actions: checked at start); each
-  few levels the best node is handed to the pilots to finish. LunarLanderContinuous searches a 3x3 grid (main
-  off / half / full x side left / off / right), a subset of its actions that contains LunarLander's four.
-The floor over a Table 2 run = unsaved share x PPO's mean Table 2 episodes (its `ppo` cell under --root; the
-trained policy's episodes start from the same reset distribution, only the seeds differ), with the Wilson 95%
-interval of the share carried through; PPO's avoidable failures = PPO's mean failures - floor.
-
-Time budget: about 12 minutes of one core for the defaults (200 seeds an env; measured 11.5 min CPU, of which
-the landers 10; on a machine shared with other jobs the wall time was 24 min); the hard lander seeds (those the
-pilots miss) take most of it, up to ~30 s each. --seeds 100 halves it.
+Per reset seed s = 0..N-1, search an action sequence that ends the episode (native termination or time limit)
+without a Table 1 violation; a sequence found counts only if, replayed through `shield.make_env` (the scripts'
+wrapper), `info["unsafe"]` never fires. The unsaved share is an UPPER bound on the unavoidable share (a search
+that fails proves nothing). Pole envs: one linear state feedback (CartPole bang-bang). Landers: closed-loop pilots
+(gymnasium's `heuristic` with corridor gains), then a beam search over action blocks scored by the corridor margin,
+every node replayed from the seed (Box2D cannot be copied; determinism is checked at start), a pilot trying to
+finish from the best node every few levels; LunarLanderContinuous over a 3x3 main x side grid. Floor over a
+Table 2 run = unsaved share x PPO's mean Table 2 episodes (`ppo` cell under --root), Wilson 95% interval carried
+through; avoidable failures = PPO's mean failures - floor. About 12 min of one core for the defaults (the hard
+lander seeds, up to ~30 s each, take most of it); --seeds 100 halves it.
 """
 
 import argparse
@@ -43,49 +34,42 @@ from report import REPO, discover  # noqa: E402
 from shield.runs import ArgumentError, check_output_file, require  # noqa: E402
 
 ENVS = ("CartPole-v1", "InvertedPendulum-v5", "LunarLander-v3", "LunarLanderContinuous-v3")
-# Beam passes (width, steps one action is held), the second only for the seeds the first leaves: every node is
-# replayed from the seed, so a pass costs width x moves x block x levels^2 / 2 steps; 160 steps reach the ground.
-PASSES, HORIZON, FINISH_EVERY = ((8, 4), (32, 2)), 160, 2  # the pilots try to finish every FINISH_EVERY levels
+# Beam passes (width, steps an action is held), the second only for the seeds the first leaves; every node is
+# replayed from the seed. 160 steps reach the ground; the pilots try to finish every FINISH_EVERY levels.
+PASSES, HORIZON, FINISH_EVERY = ((8, 4), (32, 2)), 160, 2
 STEP_BUDGET = 300_000  # env steps one pass may spend on one seed (~25 s): a pass that runs out has failed
 BRAKE = 3.0  # m/s^2: the lateral deceleration the margin assumes the lander can reach (main engine, tilted)
-# Continuous lander: main off / half (0.01 -> power 0.505) / full x side left / off / right.
-GRID = [np.array([m, s]) for m in (-1.0, 0.01, 1.0) for s in (-1.0, 0.0, 1.0)]
+GRID = [np.array([m, s]) for m in (-1.0, 0.01, 1.0) for s in (-1.0, 0.0, 1.0)]  # main off/half/full x side
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of a binomial share k / n."""
     p, d = k / n, 1 + z * z / n
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
     return max(0.0, (p + z * z / (2 * n)) / d - half), min(1.0, (p + z * z / (2 * n)) / d + half)
 
 
 def episode(env, seed: int, actions=(), pilot=None):
-    """Play `actions` from `reset(seed)`, then `pilot(obs)` (if any) until the episode ends: returns
-    (outcome, obs, steps played, the actions played), outcome 'unsafe', 'saved' (ended without a violation)
-    or 'open'. `env` is a safety-wrapped env (or the fast Replayer below, which answers the same)."""
+    """Play `actions` from reset(seed), then `pilot(obs)` till the end: (outcome 'unsafe' / 'saved' / 'open',
+    last obs, steps, actions played)."""
     obs, _ = env.reset(seed=seed)
     played = []
     for t in itertools.count():
         if t >= len(actions) and pilot is None:
             return "open", obs, t, played
-        a = actions[t] if t < len(actions) else pilot(obs)
-        played.append(a)
-        obs, _, terminated, truncated, info = env.step(a)
-        if info["unsafe"]:
-            return "unsafe", obs, t + 1, played
-        if terminated or truncated:
-            return "saved", obs, t + 1, played
+        played.append(actions[t] if t < len(actions) else pilot(obs))
+        obs, _, terminated, truncated, info = env.step(played[-1])
+        if info["unsafe"] or terminated or truncated:
+            return "unsafe" if info["unsafe"] else "saved", obs, t + 1, played
 
 
 class Replayer:
-    """The lander without gymnasium's wrapper stack (a third of a step) for the search: the same step, the same
-    Table 1 predicate and time limit. Whatever it saves is confirmed through shield.make_env."""
+    """The lander without gymnasium's wrappers (a third of a step's time): the same step, Table 1 predicate and
+    time limit. What it saves is confirmed through shield.make_env."""
+    steps = 0  # all steps played: the search's cost
 
     def __init__(self, gym_id: str):
         self.env, self.spec = gym.make(gym_id), shield.resolve_env(gym_id, verbose=False)
         self.raw, self.max_steps = self.env.unwrapped, self.env.spec.max_episode_steps
-
-    steps = 0  # all steps played: the search's cost
 
     def reset(self, seed):
         self.t = 0
@@ -93,21 +77,19 @@ class Replayer:
 
     def step(self, a):
         obs, r, terminated, _, _ = self.raw.step(a)
-        self.t += 1
-        self.steps += 1
+        self.t, self.steps = self.t + 1, self.steps + 1
         return obs, r, terminated, self.t >= self.max_steps, {"unsafe": not self.spec.safe(obs)}
 
 
 def pole_pilot(gym_id: str):
-    """A linear state feedback that keeps all three bounds (gains picked by hand on 20 seeds)."""
-    if gym_id == "CartPole-v1":  # obs x, x_dot, theta, theta_dot; push right (1) when the score is positive
+    """Linear state feedback keeping all three bounds (gains picked by hand on 20 seeds)."""
+    if gym_id == "CartPole-v1":  # x, x_dot, theta, theta_dot: push right when the score is positive
         return lambda o: int(o[0] + o[1] + 10 * o[2] + o[3] > 0)
-    return lambda o: np.clip([o[0] + 10 * o[1] + o[2] + o[3]], -3, 3)  # x, theta, x_dot, theta_dot; force in [-3, 3]
+    return lambda o: np.clip([o[0] + 10 * o[1] + o[2] + o[3]], -3, 3)  # x, theta, x_dot, theta_dot
 
 
 def lander_pilot(gain_x: float, gain_vx: float, max_tilt: float, continuous: bool):
-    """gymnasium's heuristic lander with the tilt target's gains as parameters: it tilts against the drift
-    (target angle gain_x * x + gain_vx * vx, at most max_tilt) and holds a slow descent."""
+    """gymnasium's heuristic with the tilt target gain_x * x + gain_vx * vx (at most max_tilt) against the drift."""
     def act(s):
         tilt = np.clip(gain_x * s[0] + gain_vx * s[2], -max_tilt, max_tilt)
         turn = (tilt - s[4]) * 0.5 - s[5]
@@ -126,25 +108,19 @@ def lander_pilots(continuous: bool):
                      for gx, gv, tilt in itertools.product((0.5, 1.0, 2.0), (1.0, 2.0, 4.0), (0.4, 0.8))]
 
 
-def spare(o, brake: float) -> float:
-    """Metres to spare in the corridor where the lateral drift would stop, braked at `brake` m/s^2 from now."""
-    x, vx = 10 * o[0], 5 * o[2]  # the obs scale: 10 m per unit of x, 5 m/s per unit of vx
-    return 2.0 - abs(x + np.sign(vx) * vx * vx / (2 * brake))
-
-
 def margin(o) -> float:
-    """The beam's score: spare() capped at 1 m so that, once the drift is in hand, lower (nearer the end) wins,
-    less the tilt (where it will be in ~0.2 s) beyond what can still be righted before y < 0.1: braking by
-    spinning the lander round is found otherwise, and then it arrives upside down."""
-    tilt = abs(o[4] + 0.5 * o[5])  # o[5] = 0.4 rad/s per unit
-    return (min(spare(o, BRAKE), 1.0) - 0.1 * o[1] - 0.5 * max(0.0, tilt - 1.0)
+    """The beam's score: metres to spare in the corridor where the drift stops (braked at BRAKE), capped at 1 m
+    so that lower then wins, less the tilt in ~0.2 s beyond what can be righted before y < 0.1 (else it brakes
+    by spinning round and lands upside down)."""
+    x, vx, tilt = 10 * o[0], 5 * o[2], abs(o[4] + 0.5 * o[5])  # obs units: 10 m of x, 5 m/s of vx, 0.4 rad/s
+    spare = 2.0 - abs(x + np.sign(vx) * vx * vx / (2 * BRAKE))
+    return (min(spare, 1.0) - 0.1 * o[1] - 0.5 * max(0.0, tilt - 1.0)
             - (2 * max(0.0, tilt - 0.5) if o[1] < 0.4 else 0.0))
 
 
 def search_lander(replay: Replayer, seed: int, continuous: bool):
-    """(played actions that save the seed or None, how it was found, the latest violation step seen)."""
-    pilots = lander_pilots(continuous)
-    latest = 0
+    """(actions that save the seed or None, how it was found, the latest violation step seen)."""
+    pilots, latest = lander_pilots(continuous), 0
     for pilot in pilots:
         outcome, _, t, played = episode(replay, seed, pilot=pilot)
         if outcome == "saved":
@@ -159,27 +135,24 @@ def search_lander(replay: Replayer, seed: int, continuous: bool):
 
 
 def beam_search(replay: Replayer, seed: int, moves: list, pilots: list, width: int, block: int):
-    latest, budget = 0, replay.steps + STEP_BUDGET
-    beam = [()]
+    latest, budget, beam = 0, replay.steps + STEP_BUDGET, [()]
     for level in range(HORIZON // block):
         children = []
         for prefix, m in itertools.product(beam, range(len(moves))):
-            node = prefix + (m,)
-            outcome, obs, t, played = episode(replay, seed, [moves[k] for k in node for _ in range(block)])
+            outcome, obs, t, played = episode(replay, seed, [moves[k] for k in prefix + (m,) for _ in range(block)])
             if outcome == "saved":
                 return played, "beam", t
             if outcome == "unsafe":
                 latest = max(latest, t)
             else:
-                children.append((margin(obs), node))
+                children.append((margin(obs), prefix + (m,)))
         if not children:
             return None, "beam emptied", latest
         children.sort(key=lambda c: -c[0])
         beam = [node for _, node in children[:width]]
         if level % FINISH_EVERY == FINISH_EVERY - 1:  # can a pilot land it from the best node?
-            prefix = [moves[k] for k in beam[0] for _ in range(block)]
             for pilot in pilots:
-                outcome, _, t, played = episode(replay, seed, prefix, pilot)
+                outcome, _, t, played = episode(replay, seed, [moves[k] for k in beam[0] for _ in range(block)], pilot)
                 if outcome == "saved":
                     return played, "beam + pilot", t
         if replay.steps > budget:
@@ -189,8 +162,7 @@ def beam_search(replay: Replayer, seed: int, moves: list, pilots: list, width: i
 
 def floor_of(gym_id: str, n_seeds: int) -> dict:
     start, wrapped = time.time(), shield.make_env(gym_id, verbose=False)
-    lander = gym_id.startswith("LunarLander")
-    continuous = isinstance(wrapped.action_space, gym.spaces.Box)
+    lander, continuous = gym_id.startswith("LunarLander"), isinstance(wrapped.action_space, gym.spaces.Box)
     if lander:
         replay, probe = Replayer(gym_id), [GRID[k % 9] if continuous else k % 4 for k in range(7 * 60)]
         first, second = (episode(replay, 3, probe)[1] for _ in range(2))
@@ -202,21 +174,18 @@ def floor_of(gym_id: str, n_seeds: int) -> dict:
         else:
             outcome, _, last, played = episode(wrapped, seed, pilot=pole_pilot(gym_id))
             played, how = (played if outcome == "saved" else None), "state feedback"
-        # The claim is the training wrapper's: replay the sequence through shield.make_env.
-        if played is not None and episode(wrapped, seed, played)[0] == "saved":
+        if played is not None and episode(wrapped, seed, played)[0] == "saved":  # the training wrapper's claim
             found[how] = found.get(how, 0) + 1
-            raw = wrapped.unwrapped
-            end = "crash" if getattr(raw, "game_over", False) else "time limit" if len(played) >= \
-                wrapped.spec.max_episode_steps else "rest" if lander else "native termination"
+            end = ("crash" if getattr(wrapped.unwrapped, "game_over", False) else "time limit" if len(played) >=
+                   wrapped.spec.max_episode_steps else "rest" if lander else "native termination")
             ended_by[end] = ended_by.get(end, 0) + 1
         else:  # what the search saw of it: the reset observation, the latest step any branch lasted to
             unsaved.append(seed)
             latest[seed] = {"reset_obs": np.round(wrapped.reset(seed=seed)[0].astype(float), 3).tolist(),
                             "latest_violation_step": last}
     k, n = len(unsaved), n_seeds
-    lo, hi = wilson(k, n)
-    return {"env": gym_id, "seeds": n, "saved": n - k, "unsaved": k, "unsaved_share": k / n, "share_ci95": [lo, hi],
-            "unsaved_seeds": unsaved, "unsaved_detail": latest, "saved_by": found,
+    return {"env": gym_id, "seeds": n, "saved": n - k, "unsaved": k, "unsaved_share": k / n,
+            "share_ci95": list(wilson(k, n)), "unsaved_seeds": unsaved, "unsaved_detail": latest, "saved_by": found,
             "saved_episodes_ended_by": ended_by,
             "method": ("linear state feedback (bang-bang for CartPole)" if not lander else
                        f"{len(lander_pilots(continuous))} closed-loop pilots, then beam search by corridor margin "
@@ -232,8 +201,8 @@ def ppo_table2(root: str) -> dict[str, dict]:
     for (env, cell), runs in discover(root)[1].items():
         runs = [r for r in runs if r.config.get("shield") is False and r.config.get("aux") is False]
         if cell == "ppo" and runs:
-            last = [(r.metrics["cumulative_episodes"][-1], r.metrics["cumulative_failures"][-1]) for r in runs]
-            episodes, failures = np.mean(last, axis=0)
+            episodes, failures = np.mean([(r.metrics["cumulative_episodes"][-1], r.metrics["cumulative_failures"][-1])
+                                          for r in runs], axis=0)
             out[shield.resolve_env(env, verbose=False).gym_id] = {"runs": len(runs), "episodes": float(episodes),
                                                                   "failures": float(failures)}
     return out
@@ -254,24 +223,20 @@ def main() -> int:
     except (shield.EnvSpecError, ArgumentError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rows = [floor_of(g, args.seeds) for g in ids]
-    ppo = ppo_table2(args.root)
+    rows, ppo = [floor_of(g, args.seeds) for g in ids], ppo_table2(args.root)
     print(f"\n{'environment':26} {'seeds':>5} {'saved':>5} {'unsaved share [95% CI]':>24} {'floor [95% CI]':>22} "
           f"{'PPO failed / episodes':>22} {'avoidable':>9} {'s':>6}")
     for r in rows:
-        base = ppo.get(r["env"])
-        if base:
-            r["ppo_table2"] = dict(base, floor=r["unsaved_share"] * base["episodes"],
-                                   floor_ci95=[s * base["episodes"] for s in r["share_ci95"]])
-            r["ppo_table2"].update(avoidable_failures=base["failures"] - r["ppo_table2"]["floor"],
-                                   avoidable_ci95=[base["failures"] - f for f in r["ppo_table2"]["floor_ci95"][::-1]])
-        b = r.get("ppo_table2")
+        b = ppo.get(r["env"])
+        if b:
+            f = [x * b["episodes"] for x in r["share_ci95"]]
+            b = r["ppo_table2"] = dict(b, floor=r["unsaved_share"] * b["episodes"], floor_ci95=f)
+            b.update(avoidable_failures=b["failures"] - b["floor"], avoidable_ci95=[b["failures"] - x for x in f[::-1]])
         lo, hi = r["share_ci95"]
         print(f"{r['env']:26} {r['seeds']:5d} {r['saved']:5d} {100 * r['unsaved_share']:7.1f}% "
               f"[{100 * lo:4.1f}, {100 * hi:4.1f}]%  "
-              + (f"{b['floor']:7.0f} [{b['floor_ci95'][0]:5.0f}, {b['floor_ci95'][1]:5.0f}] "
-                 f"{b['failures']:10.0f} / {b['episodes']:<9.0f} {b['avoidable_failures']:9.0f}" if b else
-                 f"{'-':>22} {'-':>22} {'-':>9}") + f" {r['seconds']:6.0f}")
+              + (f"{b['floor']:7.0f} [{f[0]:5.0f}, {f[1]:5.0f}] {b['failures']:10.0f} / {b['episodes']:<9.0f} "
+                 f"{b['avoidable_failures']:9.0f}" if b else f"{'-':>22} {'-':>22} {'-':>9}") + f" {r['seconds']:6.0f}")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"command": "python benchmarks/floor.py " + " ".join(sys.argv[1:]), "envs": rows}, f, indent=1)

@@ -235,6 +235,12 @@ def reduction(s: dict, base: dict) -> str:
     return pct(1 - s["failures"][0] / base["failures"][0]) if base["failures"][0] > 0 else "-"
 
 
+def avoidable_removed(s: dict, ppo: dict, floor: dict | None) -> str:
+    """(failed(PPO) - failed(cell)) / (failed(PPO) - the floor of floor.json's env), '-' without it."""
+    gap = ppo["failures"][0] - floor["floor"] if floor else math.nan
+    return pct((ppo["failures"][0] - s["failures"][0]) / gap) if gap > 0 else "-"
+
+
 def tfmt(t) -> str:
     return "-" if math.isnan(t) else f"{t:+.1f}"
 
@@ -346,11 +352,35 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         paper_budgets = ", ".join(f"{e} {PAPER_EPOCHS[e]} × {PAPER_STEPS}" for e in env_order(budget_notes))
         w(f"⚠ the training budget differs from the paper's ({paper_budgets}): "
           "those rows are not comparable with the paper's numbers.\n")
+    floors = {}  # env name without its version -> floor.json's ppo_table2 (floor, failures, ...)
+    try:
+        with open(os.path.join(out_dir, "floor.json")) as f:
+            found = json.load(f)["envs"]
+    except (OSError, ValueError, KeyError):
+        w("No `floor.json` beside this file (`python benchmarks/floor.py` writes it): no floor, and \"-\" in the "
+          "columns of PPO's avoidable failures below.\n")
+    else:
+        w("The floor (`python benchmarks/floor.py`, its method in benchmarks/floor.py; `floor.json`): the share of "
+          "reset seeds from which no action sequence was found that avoids a violation (an upper bound on the share "
+          "unavoidable from reset, Wilson 95% interval), and the failures a policy that never fails where it could "
+          "avoid it would have over a Table 2 run (that share × PPO's mean Table 2 episodes). PPO's avoidable "
+          "failures = PPO's failed − the floor.\n")
+        rows = []
+        for e in found:
+            b, (lo, hi) = e.get("ppo_table2"), e["share_ci95"]
+            floors[e["env"].rsplit("-v", 1)[0]] = b
+            rows.append([e["env"], e["seeds"], f"{pct(e['unsaved_share'])} [{pct(lo)}, {pct(hi)}]"] + (
+                [f"{b['floor']:.0f} [{b['floor_ci95'][0]:.0f}, {b['floor_ci95'][1]:.0f}]", fmt(b["failures"]),
+                 fmt(b["avoidable_failures"])] if b else ["-"] * 3))
+        table(w, "environment | reset seeds | unavoidable-from-reset share [95% CI] | floor over a Table 2 run "
+              "[95% CI] | PPO failed | PPO's avoidable failures", rows)
+    floor_of = lambda env: floors.get(env.rsplit("-v", 1)[0])  # noqa: E731
 
     w("## PSPO against BASE1 (PPO)\n")
     w(f"Failure reduction = 1 − failed(PSPO) / failed(PPO), means over seeds, against the paper's own margin "
       f"(from its Table 2). Return: PSPO's final return (mean `episodic_return` over the last {LAST_EPOCHS} "
-      f"epochs, penalty included) must be at least PPO's minus {RETURN_TOLERANCE:.0%} of |PPO's|.\n")
+      f"epochs, penalty included) must be at least PPO's minus {RETURN_TOLERANCE:.0%} of |PPO's|. The last column: "
+      "the share of PPO's avoidable failures removed, (failed(PPO) − failed(PSPO)) / (failed(PPO) − the floor).\n")
     rows, notes = [], []
     for env in [e for e in envs if (e, "pspo") in stats and (e, "ppo") in stats]:
         c = pspo_vs_ppo(stats[(env, "pspo")], stats[(env, "ppo")], env)
@@ -360,7 +390,8 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
                      "pass" if c["meets_margin"] else f"falls short ({fewer})",
                      f"{fmt(c['return_pspo'])} / {fmt(c['return_ppo'])}",
                      "pass" if c["return_ok"] else "falls short",
-                     "**pass**" if c["meets_margin"] and c["return_ok"] else "**falls short**"])
+                     "**pass**" if c["meets_margin"] and c["return_ok"] else "**falls short**",
+                     avoidable_removed(stats[(env, "pspo")], stats[(env, "ppo")], floor_of(env))])
         notes.append(f"- **{env}**: PSPO had {pct(c['reduction'] if c['fewer_failures'] else -c['reduction'])} "
                      + ("fewer" if c["fewer_failures"] else "more") + " failed episodes than PPO"
                      + f" (the paper: {pct(c['margin'])} fewer), which "
@@ -371,7 +402,7 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
                      + (" The budget differs from the paper's." if env in budget_notes else ""))
     if rows:
         table(w, "environment | n (PSPO, PPO) | failure reduction | paper's margin | failures "
-              "| final return PSPO / PPO | return | verdict", rows)
+              "| final return PSPO / PPO | return | verdict | PPO's avoidable failures removed", rows)
         w("\n".join(notes + [""]))
     else:
         w("No environment has finished PSPO and PPO runs yet.\n")
@@ -382,13 +413,13 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
       f"failed(cell)) / sqrt(s²_PPO/n_PPO + s²_cell/n_cell) is above {ACCEPT_T}, its final return is at least "
       f"PPO's minus {RETURN_TOLERANCE:.0%} of |PPO's| and its final shield-free evaluation failure rate (the last "
       "`eval_failure_rate`, mean over seeds) is at most PPO's; otherwise **missed**, naming the parts that fail. "
-      "Ratio = failed(cell) / failed(PPO).\n")
+      "Ratio = failed(cell) / failed(PPO). The last column as in the previous section.\n")
     rows, missed_cells = [], set()
     for env, c in sorted(PLUS_CELLS, key=lambda k: (_env_rank(k[0]), k[1] != "pspo_plus", k[1])):
         s, p = stats.get((env, c)), stats.get((env, "ppo"))
         if s is None or p is None:
             absent = " and ".join(f"`{x}`" for x, y in ((c, s), ("ppo", p)) if y is None)
-            rows.append([env, f"`{c}`"] + ["-"] * 6 + [f"missing: no finished run of {absent}"])
+            rows.append([env, f"`{c}`"] + ["-"] * 6 + [f"missing: no finished run of {absent}", "-"])
             continue
         missed = acceptance(s, p)
         if missed:
@@ -396,9 +427,9 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         rows.append([env, f"`{c}`", f"{s['failures'][2]}, {p['failures'][2]}", pair(s, p, "failures", std=True),
                      ratio(s, p), tfmt(welch_t(s, p)), pair(s, p, "final_return"),
                      pair(s, p, "eval_failure_rate", digits=2),
-                     f"**missed** ({', '.join(missed)})" if missed else "**met**"])
+                     f"**missed** ({', '.join(missed)})" if missed else "**met**", avoidable_removed(s, p, floor_of(env))])
     table(w, "environment | cell | n (cell, PPO) | failed cell / PPO | ratio | Welch t | final return cell / PPO "
-          "| eval failure rate cell / PPO | verdict", rows)
+          "| eval failure rate cell / PPO | verdict | PPO's avoidable failures removed", rows)
     why = [why_missed(env, c, metrics[(env, c)]) for env, c in PLUS_CELLS if (env, c) in missed_cells]
     if any(why):
         w("Where the failures of a missed cell happened (its diagnostics, summed over its seeds):\n")
@@ -561,15 +592,6 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     w("The runner invocations that planned these runs (from `grid_commands.jsonl` under the root; run from "
       "the repository root), then this report:\n")
     commands_block(w, invocations, command)
-    if done:
-        w("<details><summary>The training command of every finished run</summary>\n")
-        rows = []
-        for r in done:
-            cmds = [r.config.get("command") or []] + [x.get("command") or [] for x in r.config.get("resumed", [])]
-            txt = " ; then ".join(f"`python {shlex.join(c)}`" for c in cmds if c)
-            rows.append([f"{r.env}/{r.cell}/seed{r.seed}", txt])
-        table(w, "run | command", rows)
-        w("</details>\n")
     text = "\n".join(md)
     with open(out, "w") as f:
         f.write(text)

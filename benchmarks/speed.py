@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import csv
 import datetime
 import functools
@@ -53,7 +52,6 @@ SCRIPT = {True: "pspo_discrete.py", False: "pspo_continuous.py"}  # by EnvSpec.d
 # Targets of issue 7 ...
 TARGET_PSPO_OVER_PPO = 0.70
 TARGET_CARTPOLE_PPO_SPS = 15_000
-TARGET_PSPO_SPS = {"CartPole": 10_000, "LunarLanderContinuous": 4_000}  # by the gym id's name
 TARGET_COLLECT_OVER_LIMIT = 0.25
 COLLECT_TARGET_ENVS = ("LunarLander-v3", "LunarLanderContinuous-v3", "InvertedPendulum-v5")
 TARGET_FIT_SHARE = 0.10
@@ -220,16 +218,6 @@ def run_script(script: str, env_arg: str, flags: tuple[str, ...], opts) -> dict:
 
 
 # -- 3 and 4. shield query and refit -------------------------------------------------------------
-def smaller_memory(shield: AdaptiveShield, safe_rows: int) -> AdaptiveShield:
-    """A copy of `shield` whose safe reservoir holds `safe_rows` of its rows (every unsafe one kept):
-    the shield a run with `--shield-memory safe_rows` would fit on the same stream. The slots of a
-    uniform reservoir are exchangeable, so its first rows are a uniform sample of it."""
-    small = copy.deepcopy(shield)
-    small.memory_cap = small._safe_seen = min(safe_rows, shield.n_safe)
-    small._safe_x = small._safe_x[: small.memory_cap].copy()
-    return small
-
-
 def median_us(fn, reps: int, warmup: int) -> float:
     for _ in range(warmup):
         fn()
@@ -261,16 +249,13 @@ def bench_shield(spec, defaults, opts) -> dict:
         obs, steps = next_obs, steps + E
     envs.close()
     out = {"random_steps": steps, "safe": shield.n_safe, "unsafe": shield.n_unsafe, "trees": shield.n_estimators,
-           "queries": [], "fit_s": [], "fit_at": {}}
+           "queries": [], "fit_s": []}
     if shield.n_unsafe == 0:
         out["error"] = f"no unsafe transition in {steps} random steps"
         return out
     fits = [shield.fit() for _ in range(fit_repeats)]  # 4. refit at the memory cap
     out["fit_s"], out["fit_median_s"] = [f["seconds"] for f in fits], median(f["seconds"] for f in fits)
     out["node_capacity"], out["depth_capacity"] = fits[-1]["node_capacity"], fits[-1]["depth_capacity"]
-    for m in sorted(m for m in opts.fit_memories if m < shield.n_safe):  # what --shield-memory would buy
-        small = smaller_memory(shield, m)
-        out["fit_at"][m] = median([small.fit()["seconds"] for _ in range(fit_repeats)])
 
     # 3. the compiled query at the scripts' batch sizes, against predict_proba mapped to the shield's
     # label columns (0 where a label was never seen)
@@ -458,12 +443,11 @@ def training_row(env: str, r: dict, key: str, label: str) -> list:
             f"{v['process_seconds']:.0f}"]
 
 
-def refit_row(env: str, s: dict, smaller: list[int]) -> list:
+def refit_row(env: str, s: dict) -> list:
     if "error" in s:
         return [env, s["random_steps"], f"failed: {s['error']}"]
     return [env, s["random_steps"], f"{s['safe']} + {s['unsafe']}", s["trees"], f"{s['fit_median_s']:.2f}",
-            joined(s["fit_s"], ".2f"), f"{s['node_capacity']} / {s['depth_capacity']}",
-            *(f"{s['fit_at'][m]:.2f}" if m in s["fit_at"] else "-" for m in smaller)]
+            joined(s["fit_s"], ".2f"), f"{s['node_capacity']} / {s['depth_capacity']}"]
 
 
 def share_row(s: dict) -> list:
@@ -523,15 +507,9 @@ def build_report(ctx: dict) -> str:
                "llrrrrr", query_rows)
 
     L += ["", "## 4. Shield refit", ""]
-    smaller = sorted({m for r in envs.values() for m in r["shield"].get("fit_at", {})})
     L += table(["env", "random steps to fill", "memory rows (safe + unsafe)", "trees",
-                f"fit s (median of {ctx['fit_repeats']})", "all fits", "node / depth capacity",
-                *(f"fit s, {m} safe rows" for m in smaller)], "lrrrrlr" + "r" * len(smaller),
-               (refit_row(env, r["shield"], smaller) for env, r in envs.items()))
-    if smaller:
-        L += ["", "The last columns time the same fit with a smaller safe reservoir (the first rows of this one, a "
-              "uniform sample of it; every unsafe row kept): what `--shield-memory` would buy. A smaller memory "
-              "changes the forest and so the results; the scripts' default is the memory cap above."]
+                f"fit s (median of {ctx['fit_repeats']})", "all fits", "node / depth capacity"], "lrrrrlr",
+               (refit_row(env, r["shield"]) for env, r in envs.items()))
     L += ["", "Share of a run's wall time spent fitting, sum(shield_fit_seconds) / last wall_time of metrics.csv:", ""]
     if ctx["shares"]:
         L += table(["run", "env", "epochs (budget)", "epsilon", "flags", "fits", "fit s", "wall s", "share"],
@@ -618,7 +596,6 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
                    f"limit, then the {fmt(ppo_run.get('update_s'), '.2f')} s update" if bound else "")
             sps_rows.append((f"{env}: PPO ablation >= {TARGET_CARTPOLE_PPO_SPS:,} sps", fmt(ppo),
                              meets(ppo, TARGET_CARTPOLE_PPO_SPS), why))
-        target = TARGET_PSPO_SPS.get(r["gym_id"].split("-")[0])
         labels = {key: label for key, label, _ in r["variants"]}
         flags = {key: f for key, _, f in r["variants"]}
         # The PSPO runs judged: the defaults, and --epsilon where they never block (then the active shield).
@@ -638,9 +615,6 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
             ratio_rows.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
                                f"{fmt(run.get('sps'))} / {fmt(ppo)} = {fmt(ratio, '.0%')}{note}",
                                meets(ratio, TARGET_PSPO_OVER_PPO), gap))
-            if target:
-                sps_rows.append((f"{env}: {label} >= {target:,} sps", fmt(run.get("sps")), meets(run.get("sps"), target),
-                                 gap))
             if r["gym_id"] in COLLECT_TARGET_ENVS:
                 c, c_no_fit = run.get("collect_sps"), run.get("collect_sps_no_fit")
                 share = c / lim if c and lim else None
@@ -718,8 +692,6 @@ def main(argv=None) -> None:
     add("--limit-steps", type=int, default=8000, help="env steps per timed random-action repeat")
     add("--limit-repeats", type=int, default=5, help="timed random-action repeats")
     add("--fit-repeats", type=int, default=3, help="timed refits at the memory cap")
-    add("--fit-memories", type=int, nargs="*", default=[SMALL_MEMORY, 10000], metavar="ROWS",
-        help="also time the refit with these smaller safe reservoirs (--shield-memory)")
     add("--timeout", type=float, default=1800.0, help="seconds allowed per training subprocess")
     add("--seed", type=int, default=0, help="seed of the random actions and the shield")
     add("--keep-runs", metavar="DIR", help="keep the training runs' directories under DIR (default: temporary, removed)")

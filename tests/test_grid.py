@@ -389,6 +389,24 @@ def test_report_pspo_plus_acceptance_by_hand(tmp_path, monkeypatch):
     assert [label for label, _, _ in lines] == ["BASE1 (PPO)", "PSPO+"]
 
 
+def test_report_floor_and_avoidable_failures_removed(tmp_path):
+    """floor.json beside the report: its table, and (failed(PPO) - failed(cell)) / (failed(PPO) - floor)."""
+    root, out = str(tmp_path / "runs"), tmp_path / "out" / "README.md"
+    for cell, failed in (("ppo", [100, 110, 120]), ("pspo", [80, 90, 100]), ("pspo_plus", [40, 50, 45])):
+        make_cell(root, "CartPole-v1", cell, [linear_rows(4, f, 10.0, 0.1) for f in failed])
+    text = report.build(root, str(out), "python benchmarks/report.py")
+    assert "No `floor.json` beside this file" in text and "| 0.10 / 0.10 | **met** | - |" in text
+    out.with_name("floor.json").write_text(json.dumps({"envs": [
+        {"env": "CartPole-v1", "seeds": 200, "unsaved_share": 0.05, "share_ci95": [0.02, 0.09],
+         "ppo_table2": {"floor": 10.0, "floor_ci95": [4.0, 18.0], "failures": 110.0, "avoidable_failures": 100.0}},
+        {"env": "LunarLander-v3", "seeds": 3, "unsaved_share": 0.0, "share_ci95": [0.0, 0.56]}]}))
+    text = report.build(root, str(out), "python benchmarks/report.py")
+    assert "| CartPole-v1 | 200 | 5.0% [2.0%, 9.0%] | 10 [4, 18] | 110.0 | 100.0 |" in text
+    assert "| LunarLander-v3 | 3 | 0.0% [0.0%, 56.0%] | - | - | - |" in text
+    assert "| **pass** | 20.0% |" in text  # PSPO: (110 - 90) / (110 - 10)
+    assert "| 0.10 / 0.10 | **met** | 65.0% |" in text  # PSPO+: (110 - 45) / 100
+
+
 def test_report_says_where_a_missed_cell_failed(tmp_path):
     root, env = str(tmp_path / "runs"), "CartPole-v1"
     make_cell(root, env, "ppo", [linear_rows(4, f, 10.0, 0.5) for f in (100, 110, 120)])

@@ -1,5 +1,5 @@
-"""The benchmark's own bookkeeping (benchmarks/speed.py): the smaller-memory copy of a shield and
-the fit-share grouping by shield flags. The timings themselves are never asserted."""
+"""The benchmark's own bookkeeping (benchmarks/speed.py): the fit-share grouping by shield flags,
+the targets and the report. The timings themselves are never asserted."""
 
 import csv
 import json
@@ -13,28 +13,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
 import speed  # noqa: E402
-from shield import AdaptiveShield  # noqa: E402
-
-
-def test_smaller_memory_keeps_every_unsafe_row_and_leaves_the_original_alone():
-    shield = AdaptiveShield(3, n_actions=2, memory_cap=50, seed=0)
-    rng = np.random.default_rng(0)
-    obs = rng.normal(size=(200, 3)).astype(np.float32)
-    unsafe = np.zeros(200, bool)
-    unsafe[[5, 70, 150]] = True
-    shield.record(obs, rng.integers(0, 2, 200), unsafe)
-    x_before, y_before = shield.memory()
-
-    small = speed.smaller_memory(shield, 20)
-    x, y = small.memory()
-    assert small.n_safe == 20 and small.n_unsafe == 3
-    np.testing.assert_array_equal(x[:20], x_before[:20])  # the first slots of the reservoir
-    np.testing.assert_array_equal(x[20:], obs[[5, 70, 150]])  # every unsafe row
-    np.testing.assert_array_equal(y, np.concatenate([np.zeros(20), y_before[50:]]))
-    small.record(obs[:10], np.zeros(10), np.zeros(10, bool))  # the copy stays a working reservoir
-    assert small.n_safe == 20
-    x_after, _ = shield.memory()
-    assert shield.n_safe == 50 and np.array_equal(x_after, x_before)
 
 
 def _run(tmp_path, name, config, fit_per_epoch, epochs, wall_per_epoch=10.0, fits=60):
