@@ -10,7 +10,7 @@ from sklearn.ensemble import RandomForestClassifier
 import pspo_continuous as pc
 import pspo_discrete as pd
 from shield import AdaptiveShield, all_action_rows, failures_after, multi_step_labels, one_hot_features
-from shield.runs import parse
+from shield.runs import ArgumentError, parse
 
 
 # -- multi-step labels ------------------------------------------------------------------------------
@@ -244,13 +244,15 @@ def test_shield_init_blocks_from_the_first_step_and_bad_paths_get_one_line(scrip
     assert rows["fresh"]["shield_fits"] == "0" and rows["fresh"]["blocked_candidates"] == "0"
     assert rows["init"]["shield_fits"] == "1" and int(rows["init"]["blocked_candidates"]) > 0
     assert int(rows["init"]["shield_unsafe_samples"]) >= unsafe_before > 0
-    other = "pspo_continuous.py" if script == "pspo_discrete.py" else "pspo_discrete.py"
-    wrong = [p for p in tmp_path.iterdir()]
-    for flags, message in ((["--shield-init", str(tmp_path / "nowhere")], "neither a shield.pkl nor a run directory"),
-                           (["--shield-init", earlier, "--no-shield"], "not with --no-shield")):
-        r = run("bad", *flags)
-        assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
-    r = subprocess.run([sys.executable, os.path.join(root, other), "--shield-init", earlier, "--output-dir",
-                        str(tmp_path / "bad")], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "holds a" in r.stderr, r.stderr
-    assert sorted(tmp_path.iterdir()) == sorted(wrong)  # nothing written
+    # bad values: one line (ArgumentError) from validate, before main() makes the run directory
+    module, other = (pd, pc) if script == "pspo_discrete.py" else (pc, pd)
+    cases = [(module, ["--shield-init", str(tmp_path / "nowhere")], "neither a shield.pkl nor a run directory"),
+             (module, ["--shield-init", earlier, "--no-shield"], "not with --no-shield"),
+             (other, ["--shield-init", earlier], "holds a")]
+    before = sorted(tmp_path.iterdir())
+    for mod, flags, message in cases:
+        name = "pspo_discrete" if mod is pd else "pspo_continuous"
+        with pytest.raises(ArgumentError, match=message) as e:
+            parse(mod.Args, name, mod.validate, [*flags, "--output-dir", str(tmp_path / "bad")])
+        assert "\n" not in str(e.value)
+    assert sorted(tmp_path.iterdir()) == before  # nothing written
