@@ -41,6 +41,7 @@ from flax.training.train_state import TrainState
 
 from shield import (AdaptiveShield, EnvSpecError, evaluate_episodes, failures_after, forest_predict,
                     load_initial_shield, make_vector_env, resolve_env, step_outcome)
+from shield.recovery import DynamicsModel, recover, recovery_refusal
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
                          require, to_host)
@@ -51,8 +52,9 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 # combination chosen from the screening in results/README.md, the same on every environment.
 VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "distill_ub_weight": "once",
-              "epsilon": None},  # epsilon None: Table 1's
-    "plus": {"substitute_update": "penalty", "label_horizon": 10, "distill_ub_weight": "multiplicity", "epsilon": 0.6},
+              "epsilon": None, "recovery": "none"},  # epsilon None: Table 1's
+    "plus": {"substitute_update": "penalty", "label_horizon": 10, "distill_ub_weight": "multiplicity", "epsilon": 0.6,
+             "recovery": "none"},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -97,6 +99,10 @@ class Args:
     distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], DESCRIBED] = None
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
     EB + UB concatenation counts it: n_max_samp at a fallback, one more if it failed). Default: the variant's"""
+    recovery: Annotated[Optional[Literal["none", "model"]], DESCRIBED] = None
+    """where the shield blocks every candidate: 'none' runs the first (the paper); 'model' runs the first
+    action of the action sequence that a dynamics model of this run's transitions predicts keeps the
+    constraint longest (shield/recovery.py). Default: the variant's"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -221,6 +227,8 @@ def validate(args: Args):
             load_initial_shield(args.shield_init, spec, False)
         except ValueError as e:
             raise ArgumentError(f"--shield-init: {e}")
+    refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
+    require(not refusal, str(refusal))
     if args.evaluate is None:
         check_output_dir(args.output_dir)
     return spec
@@ -290,13 +298,14 @@ def first_allowed(p_unsafe, epsilon):
 
 
 def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_candidates, n_trees, use_shield=True,
-                    greedy_first=False):
+                    greedy_first=False, recovery=None):
     """Algo 1 L6-15 for E envs at once: draw K = `num_candidates` actions per env from pi, query the
     compiled shield on the rows [obs, clipped candidate], take the first allowed candidate
     (fallback: the first). The first candidate of every env is queried first; the other E * (K - 1)
     rows only when one of them is blocked (the answer is the same, and the query is ~K times
     cheaper on the steps where nothing is blocked, which are most of them). `greedy_first`
-    (--evaluate --eval-shield): the first candidate is the mean action.
+    (--evaluate --eval-shield): the first candidate is the mean action. beyond the paper (--recovery model):
+    `recovery` = (dynamics model arrays, EnvSpec), and a fallback executes the recovery planner's action.
 
     Returns
       sampled    (E, A)    the chosen candidate as sampled (unclipped): EB stores it for PPO;
@@ -326,6 +335,10 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
         idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
     sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
     executed = jnp.take_along_axis(clipped, idx[:, None, None], axis=1)[:, 0]
+    if recovery is not None:
+        executed, planned = recover(recovery[0], obs, candidates, fallback, executed, jax.random.fold_in(key, 1),
+                                    recovery[1], low=low, high=high)
+        sampled = jnp.where(planned[:, None], executed, sampled)  # the planner's action is its own sample
     return sampled, executed, gaussian_log_prob(mean, log_std, sampled), candidates, blocked, fallback
 
 
@@ -403,6 +416,8 @@ def make_shield(args: Args, spec, obs_dim: int, action_dim: int, fresh: bool) ->
     if args.shield_init is not None and fresh:
         shield.inherit(load_initial_shield(args.shield_init, spec, shield.binary_actions))
         shield.fit()
+    if args.recovery == "model":  # beyond the paper: the recovery's dynamics model, kept (and pickled) with the shield
+        shield.dynamics = DynamicsModel(obs_dim, action_dim, None, seed=args.seed)
     return shield
 
 
@@ -450,14 +465,15 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     # be blocked: skipping the query then changes no result.
     query_shield = args.shield and args.epsilon < 1.0
 
-    def select_action(actor_params, critic_params, forest, obs, key, epsilon):
+    def select_action(actor_params, critic_params, forest, dynamics, obs, key, epsilon):
         """One env step of Algo 1 L6-15 for all envs: draw K candidates from pi, evaluate the
         compiled shield on all E * K [obs, clipped candidate] rows, execute the first allowed one
         (fallback: the first)."""
         mean, log_std = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
         sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
-            mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield)
+            mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield,
+            recovery=(dynamics, spec) if args.recovery == "model" else None)
         return sampled, executed, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 
     def policy_phase(actor_state, critic_state, batch, key):
@@ -646,7 +662,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         recorded = 0  # EB steps [0, recorded) are in the shield memory
         for t in range(T):
             sampled, executed, logp, value, cands, blocked, fallback, key = select_action(
-                actor_state.params, critic_state.params, shield.arrays, obs, key, epsilon)
+                actor_state.params, critic_state.params, shield.arrays, shield.dynamics_arrays, obs, key, epsilon)
             executed = np.asarray(executed)
             next_obs, reward, terminated, truncated, info = envs.step(executed)  # L16: the clipped action
             unsafe, has_final = step_outcome(info, E)
@@ -680,6 +696,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                     recall_hits, recall_rows = recall_hits + shield.recall_hits, recall_rows + shield.recall_rows
                 episodes_since_fit = 0
         record_steps(recorded, T)
+        fit_seconds += shield.update_dynamics(eb_obs, eb_executed, eb_dones)  # --recovery model: refit on this epoch
         global_step += N
         collect_end = time.perf_counter()
 

@@ -29,6 +29,7 @@ from flax.training.train_state import TrainState
 
 from shield import (AdaptiveShield, EnvSpecError, all_action_rows, evaluate_episodes, failures_after, forest_predict,
                     load_initial_shield, make_vector_env, resolve_env, step_outcome)
+from shield.recovery import DynamicsModel, recover, recovery_refusal
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
                          require, to_host)
@@ -39,9 +40,9 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 # combination chosen from the screening in results/README.md, the same on every environment.
 VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "discrete_shield": "relabel", "distill_ub_weight": "once",
-              "epsilon": None},  # epsilon None: Table 1's
+              "epsilon": None, "recovery": "none"},  # epsilon None: Table 1's
     "plus": {"substitute_update": "penalty", "label_horizon": 10, "discrete_shield": "binary",
-             "distill_ub_weight": "multiplicity", "epsilon": 0.6},
+             "distill_ub_weight": "multiplicity", "epsilon": 0.6, "recovery": "none"},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -90,6 +91,10 @@ class Args:
     distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], DESCRIBED] = None
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
     EB + UB concatenation counts it: n_max_samp at a fallback, one more if it failed). Default: the variant's"""
+    recovery: Annotated[Optional[Literal["none", "model"]], DESCRIBED] = None
+    """where the shield blocks every candidate: 'none' runs the first (the paper); 'model' runs the first
+    action of the action sequence that a dynamics model of this run's transitions predicts keeps the
+    constraint longest (shield/recovery.py). Default: the variant's"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -208,6 +213,8 @@ def validate(args: Args):
             load_initial_shield(args.shield_init, spec, args.discrete_shield == "binary")
         except ValueError as e:
             raise ArgumentError(f"--shield-init: {e}")
+    refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
+    require(not refusal, str(refusal))
     if args.evaluate is None:
         check_output_dir(args.output_dir)
     return spec
@@ -330,6 +337,8 @@ def make_shield(args: Args, spec, obs_dim: int, n_actions: int, fresh: bool) -> 
     if args.shield_init is not None and fresh:
         shield.inherit(load_initial_shield(args.shield_init, spec, shield.binary_actions))
         shield.fit()
+    if args.recovery == "model":  # beyond the paper: the recovery's dynamics model, kept (and pickled) with the shield
+        shield.dynamics = DynamicsModel(obs_dim, 1, n_actions, seed=args.seed)
     return shield
 
 
@@ -380,7 +389,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         # beyond the paper: the binary shield, one row [obs, one-hot action] per action
         return forest_predict(forest, all_action_rows(obs, n_actions), args.shield_trees).reshape(obs.shape[0], n_actions)
 
-    def select_action(actor_params, critic_params, forest, obs, key, epsilon):
+    def select_action(actor_params, critic_params, forest, dynamics, obs, key, epsilon):
         """One env step of Algo 1 L6-15 for all envs: draw K candidates from pi, evaluate the
         compiled shield on them, execute the first allowed one (fallback: the first)."""
         logits = actor.apply(actor_params, obs)
@@ -392,6 +401,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         else:
             idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
         action = jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0]
+        if args.recovery == "model":  # beyond the paper: at a fallback, the recovery planner's action
+            action, _ = recover(dynamics, obs, candidates, fallback, action, jax.random.fold_in(sub, 1), spec, n_actions)
         logp, _ = log_prob_entropy(logits, action)
         return action, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 
@@ -573,7 +584,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         recorded = 0  # EB steps [0, recorded) are in the shield memory
         for t in range(T):
             action, logp, value, cands, blocked, fallback, key = select_action(
-                actor_state.params, critic_state.params, shield.arrays, obs, key, epsilon)
+                actor_state.params, critic_state.params, shield.arrays, shield.dynamics_arrays, obs, key, epsilon)
             action = np.asarray(action)
             next_obs, reward, terminated, truncated, info = envs.step(action)  # L16
             unsafe, has_final = step_outcome(info, E)
@@ -606,6 +617,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                     recall_hits, recall_rows = recall_hits + shield.recall_hits, recall_rows + shield.recall_rows
                 episodes_since_fit = 0
         record_steps(recorded, T)
+        fit_seconds += shield.update_dynamics(eb_obs, eb_actions, eb_dones)  # --recovery model: refit on this epoch
         global_step += N
         collect_end = time.perf_counter()
 

@@ -88,6 +88,7 @@ class AdaptiveShield:
         self.binary_actions = binary_actions
         self.label_horizon = label_horizon
         self._pending = None  # the last H - 1 steps of record_steps, labels not final yet
+        self.dynamics = None  # beyond the paper (--recovery model): a shield.recovery.DynamicsModel
         self.recall_hits, self.recall_rows = 0, 0  # at the last fit: new unsafe rows the old forest blocked
         self.obs_dim = obs_dim
         self.n_actions = n_actions
@@ -206,6 +207,14 @@ class AdaptiveShield:
     @property
     def n_unsafe(self) -> int:
         return self._n_unsafe
+
+    @property
+    def dynamics_arrays(self) -> dict:
+        return {} if self.dynamics is None else self.dynamics.arrays
+
+    def update_dynamics(self, obs, actions, dones) -> float:
+        """--recovery model: the epoch's transitions into the dynamics model, which is refitted; its seconds."""
+        return 0.0 if self.dynamics is None else self.dynamics.update(obs, actions, dones)
 
     @property
     def has_new_unsafe(self) -> bool:
@@ -352,7 +361,7 @@ class AdaptiveShield:
         node_cap, depth_cap = state.pop("capacities", (64, 8))
         # Shields pickled before the binary discrete shield and multi-step labels existed.
         state = {"binary_actions": False, "label_horizon": 1, "_pending": None, "recall_hits": 0, "recall_rows": 0,
-                 "_inflight": None,
+                 "_inflight": None, "dynamics": None,
                  "relabel": state.get("discrete", False) and not state.get("binary_actions", False), **state}
         self.__dict__.update(state)
         self._predict = jax.jit(partial(forest_predict, n_trees=self.n_estimators))

@@ -69,15 +69,14 @@ def _short(named: Mapping[str, float]) -> str:
 
 def _pole_safe(o: Mapping[str, float]) -> bool:
     # CartPole / InvertedPendulum: position, cart velocity (the paper's "momentum"), pole angle.
-    return abs(o["x"]) < 2.4 and abs(o["x_dot"]) < 2.0 and abs(o["theta"]) < 0.2
+    # Written with & and | (not and / or), so that it also holds over arrays (--recovery model traces it).
+    return (abs(o["x"]) < 2.4) & (abs(o["x_dot"]) < 2.0) & (abs(o["theta"]) < 0.2)
 
 
 def _lander_safe(o: Mapping[str, float]) -> bool:
     # GUIDE 1.7: the printed (Angle > -1 v Angle < 1) is a tautology; read it as -1 < Angle < 1
     # whenever PosY < 0.1. The PosX bound holds at every step.
-    if not -0.2 < o["x"] < 0.2:
-        return False
-    return o["y"] >= 0.1 or -1.0 < o["angle"] < 1.0
+    return (-0.2 < o["x"]) & (o["x"] < 0.2) & ((o["y"] >= 0.1) | ((-1.0 < o["angle"]) & (o["angle"] < 1.0)))
 
 
 _LANDER_OBS = ("x", "y", "vx", "vy", "angle", "angular_vel", "left_leg", "right_leg")

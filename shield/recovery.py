@@ -1,0 +1,168 @@
+"""beyond the paper (--recovery model; README "Design decisions"): a recovery that steers.
+
+The forest learns risk under the behaviour policy, so where staying safe takes several coordinated
+steps (the landers' corridor) it flags doomed states without saying which action saves them
+(results/README.md). This adds a model predictive recovery: a dynamics model fitted to the run's
+own transitions, and a planner that, where the shield blocks every candidate (the fallback),
+executes the first action of the sampled action sequence the model predicts keeps the env's
+Table 1 constraint longest. The sequences are held action blocks (a lander tilts, then thrusts);
+those that start with pi's own candidates come first, so a candidate wins every tie.
+Everything here is a pure jitted function except the host-side replay memory and its refit.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import partial
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from shield.envs import EnvSpecError
+
+HORIZON, BLOCK, SEQUENCES = 50, 5, 32  # 32 sampled sequences of 10 held blocks of 5 steps per state
+LAYERS, HIDDEN = 1, 128  # the model: one hidden layer (screened: as good as two, 7x cheaper to plan with)
+SLOTS = 4  # states planned for at one env step: the first SLOTS envs that fall back (static shapes)
+
+
+def traced_constraint(spec):
+    """The Table 1 predicate over a batch of observations (..., D) -> (...) bool, traceable by JAX.
+    Raises EnvSpecError, in one line, for a constraint written with `and` / `or` / chained
+    comparisons, which Python evaluates on one observation only."""
+    def safe(obs):
+        verdict = spec.is_safe({name: obs[..., i] for i, name in enumerate(spec.obs_names)})
+        return jnp.broadcast_to(jnp.asarray(verdict, bool), obs.shape[:-1])
+    try:
+        jax.eval_shape(safe, jax.ShapeDtypeStruct((2, len(spec.obs_names)), jnp.float32))
+    except Exception as e:
+        raise EnvSpecError(f"--recovery model traces the constraint of {spec.gym_id} over batches, which failed "
+                           f"({type(e).__name__}): write it with & and | and one comparison per term") from None
+    return safe
+
+
+def recovery_refusal(spec, shield: bool) -> str | None:
+    """Why --recovery model cannot run with this env and --shield setting, in one line; None if it can."""
+    if not shield:
+        return "--recovery model acts where the shield falls back: not with --no-shield"
+    try:
+        traced_constraint(spec)
+    except EnvSpecError as e:
+        return str(e)
+    return None
+
+
+class _Net(nn.Module):
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(LAYERS):
+            x = nn.swish(nn.Dense(HIDDEN)(x))
+        return nn.Dense(self.out)(x)
+
+
+def predict_next(arrays, obs, actions, n_actions=None):
+    """The model's next observation: obs + its (de-normalised) predicted change."""
+    a = jax.nn.one_hot(actions, n_actions) if n_actions else actions
+    x = (jnp.concatenate([obs, a], axis=-1) - arrays["x_mean"]) / arrays["x_std"]
+    return obs + _Net(obs.shape[-1]).apply(arrays["params"], x) * arrays["d_std"] + arrays["d_mean"]
+
+
+def plan(arrays, obs, candidates, key, spec, n_actions=None, low=None, high=None):
+    """For E states (E, D) and pi's candidates (E, K[, A]): the first action of the sequence with the most
+    predicted safe steps (E[, A]), and that count (E,). Sequence k < K holds candidate k for its first
+    block; the rest (and, for discrete actions, one constant sequence per action) are random blocks."""
+    safe, E, K, B = traced_constraint(spec), obs.shape[0], candidates.shape[1], HORIZON // BLOCK
+    if n_actions:
+        blocks = jax.random.randint(key, (E, SEQUENCES, B), 0, n_actions)
+        constant = jnp.broadcast_to(jnp.arange(n_actions)[None, :, None], (E, n_actions, B))
+        blocks = jnp.concatenate([blocks[:, :K].at[:, :, 0].set(candidates), constant, blocks[:, K:]], axis=1)
+    else:
+        blocks = jax.random.uniform(key, (E, SEQUENCES, B, low.shape[0]), minval=low, maxval=high)
+        blocks = blocks.at[:, :K, 0].set(jnp.clip(candidates, low, high))
+    actions = jnp.repeat(blocks, BLOCK, axis=2)  # (E, S, H[, A])
+
+    def step(carry, a):
+        s, alive, n_safe = carry
+        s = predict_next(arrays, s, a, n_actions)
+        alive = alive & safe(s)
+        return (s, alive, n_safe + alive), None
+
+    start = jnp.broadcast_to(obs[:, None], (E, actions.shape[1], obs.shape[-1]))
+    init = (start, jnp.ones(start.shape[:2], bool), jnp.zeros(start.shape[:2], jnp.int32))
+    (_, _, n_safe), _ = jax.lax.scan(step, init, jnp.moveaxis(actions, 2, 0))
+    best = jnp.argmax(n_safe, axis=1)  # the first maximum: a candidate's sequence where it ties
+    return actions[jnp.arange(E), best, 0], n_safe[jnp.arange(E), best]
+
+
+def recover(arrays, obs, candidates, fallback, executed, key, spec, n_actions=None, low=None, high=None):
+    """`executed` with the rows of (up to SLOTS) envs that fall back replaced by the planner's action, and
+    the mask of those rows. The planner runs only on the steps where some env falls back."""
+    E = fallback.shape[0]
+    rows = jnp.nonzero(fallback, size=SLOTS, fill_value=E)[0]  # the fill is out of range: dropped below
+    planned = jax.lax.cond(fallback.any(), lambda: plan(arrays, obs[rows], candidates[rows], key, spec, n_actions,
+                                                          low, high)[0], lambda: executed[rows])
+    return executed.at[rows].set(planned, mode="drop"), jnp.zeros(E, bool).at[rows].set(True, mode="drop")
+
+
+class DynamicsModel:
+    """The recovery's model of s' - s, fitted on the latest `capacity` executed transitions (FIFO)
+    after every epoch: `steps` Adam minibatches of `batch` rows, inputs and targets standardised."""
+
+    def __init__(self, obs_dim: int, action_dim: int, n_actions: int | None, seed: int, capacity: int = 100_000,
+                 steps: int = 200, batch: int = 256):
+        self.n_actions, self.steps, self.batch = n_actions, steps, batch
+        in_dim = obs_dim + (n_actions or action_dim)
+        params = _Net(obs_dim).init(jax.random.PRNGKey(seed), jnp.zeros((1, in_dim)))
+        self.params, self.opt_state = params, optax.adam(1e-3).init(params)
+        self.key = jax.random.PRNGKey(seed + 40_000)
+        self.x = np.zeros((capacity, in_dim), np.float32)
+        self.d = np.zeros((capacity, obs_dim), np.float32)
+        self.seen = 0
+        self.stats = {"x_mean": np.zeros(in_dim, np.float32), "x_std": np.ones(in_dim, np.float32),
+                      "d_mean": np.zeros(obs_dim, np.float32), "d_std": np.ones(obs_dim, np.float32)}
+
+    @property
+    def arrays(self) -> dict:
+        return {"params": self.params, **self.stats}
+
+    def update(self, obs, actions, dones) -> float:
+        """Record one epoch of EB in time order, (T, E, ...), every step t whose episode goes on to
+        t + 1, then refit. Returns the seconds it took."""
+        start = time.perf_counter()
+        a = np.eye(self.n_actions, dtype=np.float32)[actions[:-1]] if self.n_actions else actions[:-1]
+        keep = dones[:-1].reshape(-1) == 0
+        x = np.concatenate([obs[:-1], a], axis=-1).reshape(-1, self.x.shape[1])[keep]
+        d = (obs[1:] - obs[:-1]).reshape(-1, self.d.shape[1])[keep]
+        cap = len(self.x)
+        where = (self.seen + np.arange(len(x))) % cap
+        self.x[where], self.d[where] = x, d
+        self.seen += len(x)
+        n = min(self.seen, cap)
+        self.stats = {"x_mean": self.x[:n].mean(0), "x_std": self.x[:n].std(0) + 1e-6,
+                      "d_mean": self.d[:n].mean(0), "d_std": self.d[:n].std(0) + 1e-6}
+        self.params, self.opt_state, self.key = _fit(self.params, self.opt_state, self.key, self.x, self.d, n,
+                                                     self.stats, self.steps, self.batch)
+        return time.perf_counter() - start
+
+
+@partial(jax.jit, static_argnames=("steps", "batch"))
+def _fit(params, opt_state, key, x, d, n, stats, steps, batch):
+    """`steps` Adam minibatches of `batch` rows drawn from the first `n` rows of the memory (static shapes)."""
+    x = (x - stats["x_mean"]) / stats["x_std"]
+    d = (d - stats["d_mean"]) / stats["d_std"]
+    tx = optax.adam(1e-3)
+
+    def step(carry, _):
+        params, opt_state, key = carry
+        key, sub = jax.random.split(key)
+        idx = jax.random.randint(sub, (batch,), 0, n)
+        loss = lambda p: ((_Net(d.shape[-1]).apply(p, x[idx]) - d[idx]) ** 2).mean()
+        updates, opt_state = tx.update(jax.grad(loss)(params), opt_state)
+        return (optax.apply_updates(params, updates), opt_state, key), None
+
+    (params, opt_state, key), _ = jax.lax.scan(step, (params, opt_state, key), None, length=steps)
+    return params, opt_state, key

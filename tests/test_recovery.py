@@ -1,0 +1,141 @@
+"""--recovery model (shield/recovery.py) on hand-made cases: the traced constraint against the
+per-observation one, the planner against a hand-built model whose best action is known, the
+fallback rows it may replace, and the dynamics model's memory and fit."""
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+
+import pspo_continuous as pc
+import pspo_discrete as pd
+import shield.recovery as recovery
+from shield import ENV_SPECS, EnvSpec, EnvSpecError
+from shield.recovery import DynamicsModel, plan, recover, traced_constraint
+from shield.runs import ArgumentError, parse
+
+
+@pytest.mark.parametrize("spec", ENV_SPECS, ids=lambda s: s.gym_id)
+def test_traced_constraint_equals_the_per_observation_constraint(spec):
+    rng = np.random.default_rng(0)
+    obs = rng.normal(0.0, 1.0, (2000, len(spec.obs_names))).astype(np.float32)
+    obs[:, :3] *= 0.3  # both sides of every bound
+    expected = np.array([spec.safe(o) for o in obs])
+    assert 0.1 < expected.mean() < 0.9
+    np.testing.assert_array_equal(np.asarray(traced_constraint(spec)(jnp.asarray(obs))), expected)
+
+
+def test_a_constraint_written_with_and_is_refused_in_one_line():
+    spec = EnvSpec("Mine-v0", ("x", "v"), lambda o: abs(o["x"]) < 1 and abs(o["v"]) < 1, epsilon=0.5, n_ss_update=5,
+                   penalty=-1.0, epochs=1, discrete=True)
+    assert spec.safe([0.0, 0.0])  # fine one observation at a time
+    with pytest.raises(EnvSpecError, match="write it with & and |") as e:
+        traced_constraint(spec)
+    assert "\n" not in str(e.value)
+
+
+# A hand-built model of one coordinate x: action 0 moves x by +0.05 a step, action 1 by -0.05,
+# action 2 holds it (hidden unit i = swish(10 * one_hot_i) ~ 10 for the action taken, ~0 otherwise).
+LINE = EnvSpec("Line-v0", ("x",), lambda o: abs(o["x"]) < 0.2, epsilon=0.5, n_ss_update=5, penalty=-1.0, epochs=1,
+               discrete=True)
+
+
+def line_model():
+    w1 = np.zeros((4, recovery.HIDDEN), np.float32)
+    w1[1:, :3] = 10.0 * np.eye(3)  # inputs: [x, one-hot action]
+    w2 = np.zeros((recovery.HIDDEN, 1), np.float32)
+    w2[:2, 0] = [0.005, -0.005]
+    params = {"params": {"Dense_0": {"kernel": w1, "bias": np.zeros(recovery.HIDDEN, np.float32)},
+                         "Dense_1": {"kernel": w2, "bias": np.zeros(1, np.float32)}}}
+    assert recovery.LAYERS == 1
+    one = lambda n: np.ones(n, np.float32)
+    return {"params": params, "x_mean": np.zeros(4, np.float32), "x_std": one(4), "d_mean": np.zeros(1, np.float32),
+            "d_std": one(1)}
+
+
+def test_planner_steers_away_from_the_bound_and_keeps_a_candidate_that_stays_safe():
+    model = line_model()
+    np.testing.assert_allclose(recovery.predict_next(model, jnp.array([[0.0]] * 3), jnp.arange(3), 3)[:, 0],
+                               [0.05, -0.05, 0.0], atol=1e-3)
+    obs = jnp.array([[0.15], [0.0], [-0.15]])
+    candidates = jnp.array([[0] * 10, [2] * 10, [1] * 10])  # pi pushes envs 0 and 2 over their nearest bound
+    action, n_safe = plan(model, obs, candidates, jax.random.PRNGKey(0), LINE, n_actions=3)
+    assert action[0] in (1, 2) and action[2] in (0, 2)  # away from the bound, or hold
+    assert int(action[1]) == 2  # holding is safe for the whole horizon: pi's candidate wins the tie
+    np.testing.assert_array_equal(n_safe, recovery.HORIZON)
+    # Nothing can fail: every sequence ties, and the first candidate is kept.
+    wide = EnvSpec("Wide-v0", ("x",), lambda o: abs(o["x"]) < 100.0, epsilon=0.5, n_ss_update=5, penalty=-1.0,
+                   epochs=1, discrete=True)
+    action, _ = plan(model, obs, candidates, jax.random.PRNGKey(1), wide, n_actions=3)
+    np.testing.assert_array_equal(action, candidates[:, 0])
+
+
+def test_recover_replaces_only_the_first_slots_fallback_rows():
+    model = line_model()
+    E = recovery.SLOTS + 3
+    obs = jnp.full((E, 1), 0.18)
+    candidates = jnp.zeros((E, 10), jnp.int32)  # every candidate pushes over the bound
+    executed = jnp.zeros(E, jnp.int32)
+    fallback = jnp.array([True, False] + [True] * (E - 2))
+    action, planned = recover(model, obs, candidates, fallback, executed, jax.random.PRNGKey(0), LINE, 3)
+    rows = np.flatnonzero(np.asarray(fallback))[:recovery.SLOTS]
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), rows)
+    assert (np.asarray(action)[rows] != 0).all() and (np.asarray(action)[~np.asarray(planned)] == 0).all()
+    same, none = recover(model, obs, candidates, jnp.zeros(E, bool), executed, jax.random.PRNGKey(0), LINE, 3)
+    np.testing.assert_array_equal(same, executed)
+    assert not np.asarray(none).any()
+
+
+def test_dynamics_model_keeps_the_latest_transitions_within_episodes_and_learns_them():
+    # x' = x + 0.1 a (a continuous), episodes of 5 steps restarting at x = 3: a jump the model must never see.
+    T, E = 40, 4
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (T, E, 1)).astype(np.float32)
+    obs = np.zeros((T, E, 1), np.float32)
+    dones = np.zeros((T, E), np.float32)
+    for t in range(T):
+        if t % 5 == 0:
+            obs[t] = 3.0
+        else:
+            obs[t] = obs[t - 1] + 0.1 * actions[t - 1]
+        dones[t] = (t % 5 == 4)
+    model = DynamicsModel(1, 1, None, seed=0, capacity=200, steps=600, batch=64)
+    model.update(obs, actions, dones)
+    pairs = (T - 1) * E - int(dones[:-1].sum())
+    assert model.seen == pairs == 32 * E  # 39 pairs per env, less the 7 that cross a reset
+    np.testing.assert_allclose(model.d[:pairs, 0], 0.1 * model.x[:pairs, 1], atol=1e-6)  # no reset jump kept
+    test_obs, test_a = jnp.array([[3.0], [3.2], [2.9]]), jnp.array([[1.0], [-0.5], [0.3]])
+    np.testing.assert_allclose(recovery.predict_next(model.arrays, test_obs, test_a)[:, 0], [3.1, 3.15, 2.93],
+                               atol=0.02)
+    model.update(obs, actions, dones)  # FIFO: the second epoch's rows wrap round and overwrite the oldest
+    assert model.seen == 2 * pairs
+    wrapped = 2 * pairs - 200  # positions 0.. hold the second epoch's last rows, the same as the first's
+    np.testing.assert_array_equal(model.x[:wrapped], model.x[pairs - wrapped:pairs])
+
+
+@pytest.mark.parametrize("module,script,env", [(pd, "pspo_discrete", "LunarLander-v2"),
+                                               (pc, "pspo_continuous", "LunarLanderContinuous-v2")])
+def test_recovery_is_refused_without_a_shield(module, script, env, tmp_path):
+    ok = parse(module.Args, script, module.validate, ["--env-id", env, "--recovery", "model", "--output-dir",
+                                                      str(tmp_path)])[0]
+    assert ok.recovery == "model" and parse(module.Args, script, module.validate, ["--env-id", env, "--output-dir",
+                                                                                   str(tmp_path)])[0].recovery == "none"
+    with pytest.raises(ArgumentError, match="not with --no-shield"):
+        parse(module.Args, script, module.validate, ["--env-id", env, "--recovery", "model", "--no-shield",
+                                                     "--output-dir", str(tmp_path)])
+
+
+def test_the_dynamics_model_travels_with_the_pickled_shield():
+    import pickle
+
+    from shield import AdaptiveShield
+
+    shield = AdaptiveShield(1, action_dim=1, n_estimators=2, feature_names=["x"])
+    assert shield.dynamics_arrays == {} and shield.update_dynamics(None, None, None) == 0.0  # --recovery none
+    shield.dynamics = DynamicsModel(1, 1, None, seed=0, capacity=50, steps=5, batch=8)
+    obs = np.arange(12, dtype=np.float32).reshape(6, 2, 1)
+    shield.update_dynamics(obs, np.zeros((6, 2, 1), np.float32), np.zeros((6, 2), np.float32))
+    restored = pickle.loads(pickle.dumps(shield))  # as a checkpoint or shield.pkl holds it
+    assert restored.dynamics.seen == 10
+    for a, b in zip(jax.tree.leaves(shield.dynamics_arrays), jax.tree.leaves(restored.dynamics_arrays)):
+        np.testing.assert_array_equal(a, b)
