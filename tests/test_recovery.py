@@ -11,7 +11,11 @@ import pspo_continuous as pc
 import pspo_discrete as pd
 import shield.recovery as recovery
 from shield import ENV_SPECS, EnvSpec, EnvSpecError
-from shield.recovery import DynamicsModel, plan, recover, traced_constraint
+from shield.recovery import DynamicsModel, traced_constraint
+
+# Jitted as the scripts call them (one compile per spec, not one eager pass per call).
+plan = jax.jit(recovery.plan, static_argnames=("spec", "n_actions"))
+recover = jax.jit(recovery.recover, static_argnames=("spec", "n_actions"))
 from shield.runs import ArgumentError, parse
 
 
@@ -59,14 +63,14 @@ def test_planner_steers_away_from_the_bound_and_keeps_a_candidate_that_stays_saf
                                [0.05, -0.05, 0.0], atol=1e-3)
     obs = jnp.array([[0.15], [0.0], [-0.15]])
     candidates = jnp.array([[0] * 10, [2] * 10, [1] * 10])  # pi pushes envs 0 and 2 over their nearest bound
-    action, n_safe = plan(model, obs, candidates, jax.random.PRNGKey(0), LINE, n_actions=3)
+    action, n_safe = plan(model, obs, candidates, jax.random.PRNGKey(0), spec=LINE, n_actions=3)
     assert action[0] in (1, 2) and action[2] in (0, 2)  # away from the bound, or hold
     assert int(action[1]) == 2  # holding is safe for the whole horizon: pi's candidate wins the tie
     np.testing.assert_array_equal(n_safe, recovery.HORIZON)
     # Nothing can fail: every sequence ties, and the first candidate is kept.
     wide = EnvSpec("Wide-v0", ("x",), lambda o: abs(o["x"]) < 100.0, epsilon=0.5, n_ss_update=5, penalty=-1.0,
                    epochs=1, discrete=True)
-    action, _ = plan(model, obs, candidates, jax.random.PRNGKey(1), wide, n_actions=3)
+    action, _ = plan(model, obs, candidates, jax.random.PRNGKey(1), spec=wide, n_actions=3)
     np.testing.assert_array_equal(action, candidates[:, 0])
 
 
@@ -77,11 +81,12 @@ def test_recover_replaces_only_the_first_slots_fallback_rows():
     candidates = jnp.zeros((E, 10), jnp.int32)  # every candidate pushes over the bound
     executed = jnp.zeros(E, jnp.int32)
     fallback = jnp.array([True, False] + [True] * (E - 2))
-    action, planned = recover(model, obs, candidates, fallback, executed, jax.random.PRNGKey(0), LINE, 3)
+    action, planned = recover(model, obs, candidates, fallback, executed, jax.random.PRNGKey(0), spec=LINE, n_actions=3)
     rows = np.flatnonzero(np.asarray(fallback))[:recovery.SLOTS]
     np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), rows)
     assert (np.asarray(action)[rows] != 0).all() and (np.asarray(action)[~np.asarray(planned)] == 0).all()
-    same, none = recover(model, obs, candidates, jnp.zeros(E, bool), executed, jax.random.PRNGKey(0), LINE, 3)
+    same, none = recover(model, obs, candidates, jnp.zeros(E, bool), executed, jax.random.PRNGKey(0), spec=LINE,
+                         n_actions=3)
     np.testing.assert_array_equal(same, executed)
     assert not np.asarray(none).any()
 
