@@ -275,7 +275,6 @@ class Status:
     state: str  # "finished" | "interrupted" | "fresh" | "ambiguous"
     run_dir: str | None = None  # the training script's run directory inside seed<k>/
     epoch: int | None = None  # epoch of its checkpoint
-    logged: int = 0  # epochs in its metrics.csv
     stale: tuple[str, ...] = ()  # run directories without a checkpoint (removed before a fresh start)
 
     def describe(self, target: int) -> str:
@@ -301,7 +300,7 @@ def run_status(seed_dir: str, target_epochs: int) -> Status:
         # Committed runs keep no checkpoint: every epoch logged is finished, so a fresh checkout does not retrain them.
         for d in children:
             if metrics_epochs(os.path.join(d, "metrics.csv")).issuperset(every_epoch):
-                return Status("finished", d, target_epochs, target_epochs)
+                return Status("finished", d, target_epochs)
         return Status("fresh", stale=stale)
     if len(with_ckpt) > 1:
         return Status("ambiguous", run_dir=with_ckpt[0], stale=stale)
@@ -309,7 +308,7 @@ def run_status(seed_dir: str, target_epochs: int) -> Status:
     logged = metrics_epochs(os.path.join(run_dir, "metrics.csv"))
     epoch = checkpoint_epoch(os.path.join(run_dir, CHECKPOINT))
     complete = logged.issuperset(every_epoch) and epoch is not None and epoch >= target_epochs
-    return Status("finished" if complete else "interrupted", run_dir, epoch, len(logged), stale)
+    return Status("finished" if complete else "interrupted", run_dir, epoch, stale)
 
 
 def read_request(seed_dir: str) -> dict | None:

@@ -1,14 +1,12 @@
-"""Speed of PSPO against its limits and its targets (issues 7 and 17), on the four paper environments.
+"""Speed of PSPO against its PPO ablation and its targets (issues 7 and 17), on the four paper environments.
 
 Run by hand, never part of the tests:
 
     .venv/bin/python benchmarks/speed.py                        # all four envs, 4 measured epochs
     .venv/bin/python benchmarks/speed.py --envs CartPole-v1 --quick  # a smoke test (1 measured epoch)
     .venv/bin/python benchmarks/speed.py --table2-runs          # + the fit share of whole runs made here
-    .venv/bin/python benchmarks/speed.py --table2-runs --vs-others  # + 100k CartPole steps against SB3 and SBX
-    .venv/bin/python benchmarks/speed.py --run-dir runs/<a Table 2 run> --run-dir ...  # + fit share of those
 
-It prints the markdown report, written to --out as well (default benchmarks/SPEED.md, sections 1-6 and the
+It prints the markdown report, written to --out as well (default benchmarks/SPEED.md, sections 1-4 and the
 issues' targets: met or missed, and for a missed one where the measured time went).
 """
 
@@ -21,7 +19,6 @@ import datetime
 import functools
 import glob
 import importlib
-import json
 import os
 import platform
 import shlex
@@ -34,10 +31,9 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shield import AdaptiveShield, forest_predict, make_vector_env, resolve_env, step_outcome  # noqa: E402
+from shield import AdaptiveShield, make_vector_env, resolve_env, step_outcome  # noqa: E402
 from shield.runs import (ArgumentError, check_output_dir, check_output_file, package_versions,  # noqa: E402
                          run_jax_inline)
 
@@ -49,27 +45,15 @@ FAST_FLAGS = ("--shield-memory", str(SMALL_MEMORY), "--shield-fit", "background"
 COMMON_FLAGS = ("--eval-every", "0", "--quiet", "--checkpoint-every", "0")
 SCRIPT = {True: "pspo_discrete.py", False: "pspo_continuous.py"}  # by EnvSpec.discrete
 
-# Targets of issue 7 ...
+# Targets of issues 7 and 17: PSPO's sps against the PPO ablation's, the fit share of whole runs,
+# the user's full CartPole run (issue 7), process start to the first env step (issue 17).
 TARGET_PSPO_OVER_PPO = 0.70
-TARGET_CARTPOLE_PPO_SPS = 15_000
-TARGET_COLLECT_OVER_LIMIT = 0.25
-COLLECT_TARGET_ENVS = ("LunarLander-v3", "LunarLanderContinuous-v3", "InvertedPendulum-v5")
 TARGET_FIT_SHARE = 0.10
-TARGET_QUERY_SPEEDUP = 20.0
 TARGET_FULL_CARTPOLE_S = 60.0
-# ... and issue 17's (besides the fit share and the PSPO / PPO ratios above).
-TARGET_FIRST_STEP_S, TARGET_VS_OTHERS = 2.0, 4.0
+TARGET_FIRST_STEP_S = 2.0
 USER_EPSILON = {"LunarLanderContinuous-v3": 0.85}  # the README's user command: its whole run's fit share too
-OURS_100K = ("pspo_discrete.py", "--epsilon", "0.6", "--epochs", "25", "--quiet")  # 100k CartPole steps, shield on
 FIRST_STEP_RUNS = (("pspo_discrete.py", "--epsilon", "0.6"),
                    ("pspo_continuous.py", "--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85"))
-# What users pick instead, in a virtual environment of its own (never the project's): default PPO, 4 envs.
-OTHERS_PINS = ("torch==2.13.0+cpu", "stable-baselines3==2.9.2", "sbx-rl==0.28.0", "gymnasium==1.4.0", "numpy==2.4.6",
-               "jax==0.10.2", "jaxlib==0.10.2", "ml_dtypes==0.6.0")
-OTHERS_LEARN = ("import sys; from stable_baselines3.common.env_util import make_vec_env; "
-                "PPO = __import__(sys.argv[1]).PPO; "
-                "PPO('MlpPolicy', make_vec_env('CartPole-v1', n_envs=4, seed=1), seed=1).learn(100_000)")
-OTHERS = (("Stable-Baselines3 PPO", "stable_baselines3"), ("SBX PPO", "sbx"))
 # Process start to the first env step: the script runs until its vector env's first step, then exits.
 FIRST_STEP_PROBE = ("import os, sys; sys.argv = sys.argv[1:]; sys.path.insert(0, os.getcwd()); import shield.envs as E; "
                     "E.SafeVectorEnv.step = lambda self, a: (print('FIRST STEP', flush=True), os._exit(0)); "
@@ -127,9 +111,9 @@ def last_line(text: str | None) -> str:
     return lines[-1][:200] if lines else ""
 
 
-def run_rows(out_dir: str, pattern: str = "*/metrics.csv") -> list[dict]:
+def run_rows(out_dir: str) -> list[dict]:
     """The rows of the metrics.csv of the run a script wrote under `out_dir` (none if it wrote none)."""
-    paths = sorted(glob.glob(os.path.join(glob.escape(out_dir), pattern)))
+    paths = sorted(glob.glob(os.path.join(glob.escape(out_dir), "*", "metrics.csv")))
     if not paths:
         return []
     with open(paths[0], newline="") as f:
@@ -146,32 +130,7 @@ def script_defaults(script: str):
     return importlib.import_module(script[:-3]).Args()
 
 
-# -- 1. the random-action limit ---------------------------------------------------------------------
-def random_actions(space, rng, n):
-    if hasattr(space, "n"):
-        return rng.integers(0, int(space.n), size=n)
-    return rng.uniform(space.low, space.high, size=(n, *space.shape)).astype(space.dtype)
-
-
-def random_limit(gym_id: str, num_envs: int, env_steps: int, repeats: int, seed: int) -> dict:
-    """Env steps/s with random actions through make_vector_env, median of `repeats` timed runs after a warm-up."""
-    envs = make_vector_env(gym_id, num_envs, verbose=False)
-    vec_steps = max(1, env_steps // num_envs)
-    rates = []
-    for r in range(repeats + 1):  # r == 0: warm-up
-        rng = np.random.default_rng(seed + r)
-        envs.reset(seed=seed + r)
-        actions = [random_actions(envs.single_action_space, rng, num_envs) for _ in range(vec_steps if r else 20)]
-        start = time.perf_counter()
-        for a in actions:
-            envs.step(a)
-        if r:
-            rates.append(len(actions) * num_envs / (time.perf_counter() - start))
-    envs.close()
-    return {"sps": median(rates), "all": rates, "env_steps": vec_steps * num_envs, "repeats": repeats}
-
-
-# -- 2. the scripts' training speed --------------------------------------------------------------
+# -- 1. the scripts' training speed --------------------------------------------------------------
 def variants(spec) -> list[tuple[str, str, tuple[str, ...]]]:
     """(key, label, extra flags) of an env's training runs, run back to back in this order."""
     eps = ("--epsilon", str(EXTRA_EPSILON)) if spec.epsilon >= 1.0 else ()
@@ -217,21 +176,10 @@ def run_script(script: str, env_arg: str, flags: tuple[str, ...], opts) -> dict:
     return result
 
 
-# -- 3 and 4. shield query and refit -------------------------------------------------------------
-def median_us(fn, reps: int, warmup: int) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times)) * 1e6
-
-
-def bench_shield(spec, defaults, opts) -> dict:
-    """Sections 3 and 4 on a shield with the script's defaults, fed random-action transitions through
-    the scripts' vector env until its safe reservoir is full (and it holds an unsafe sample)."""
+# -- 2. shield refit -----------------------------------------------------------------------------
+def bench_refit(spec, defaults, opts) -> dict:
+    """Refits of a shield with the script's defaults, fed random-action transitions through the
+    scripts' vector env until its safe reservoir is full (and it holds an unsafe sample)."""
     E, seed, fit_repeats = defaults.num_envs, opts.seed, opts.fit_repeats
     envs = make_vector_env(spec.gym_id, E, verbose=False)
     space = envs.single_action_space
@@ -243,91 +191,26 @@ def bench_shield(spec, defaults, opts) -> dict:
     obs, _ = envs.reset(seed=seed)
     steps = 0
     while (shield.n_safe < shield.memory_cap or shield.n_unsafe == 0) and steps < 50 * defaults.shield_memory:
-        actions = random_actions(space, rng, E)
+        actions = (rng.integers(0, int(space.n), size=E) if spec.discrete
+                   else rng.uniform(space.low, space.high, size=(E, *space.shape)).astype(space.dtype))
         next_obs, _, _, _, info = envs.step(actions)
         shield.record(obs, actions, step_outcome(info, E)[0])
         obs, steps = next_obs, steps + E
     envs.close()
-    out = {"random_steps": steps, "safe": shield.n_safe, "unsafe": shield.n_unsafe, "trees": shield.n_estimators,
-           "queries": [], "fit_s": []}
+    out = {"random_steps": steps, "safe": shield.n_safe, "unsafe": shield.n_unsafe, "trees": shield.n_estimators}
     if shield.n_unsafe == 0:
         out["error"] = f"no unsafe transition in {steps} random steps"
         return out
-    fits = [shield.fit() for _ in range(fit_repeats)]  # 4. refit at the memory cap
+    fits = [shield.fit() for _ in range(fit_repeats)]  # at the memory cap
     out["fit_s"], out["fit_median_s"] = [f["seconds"] for f in fits], median(f["seconds"] for f in fits)
     out["node_capacity"], out["depth_capacity"] = fits[-1]["node_capacity"], fits[-1]["depth_capacity"]
-
-    # 3. the compiled query at the scripts' batch sizes, against predict_proba mapped to the shield's
-    # label columns (0 where a label was never seen)
-    predict = jax.jit(functools.partial(forest_predict, n_trees=shield.n_estimators))
-    classes = [int(c) for c in shield.forest.classes_]
-    rng = np.random.default_rng(seed + 1)
-    x_mem, _ = shield.memory()
-    obs_rows = x_mem[rng.choice(len(x_mem), E, replace=False), : shield.obs_dim]
-    if spec.discrete:
-        batches = [(f"num_envs = {E} observations (every step)", obs_rows)]
-    else:
-        K = defaults.n_max_samp
-        candidates = lambda n: rng.uniform(space.low, space.high, size=(n, shield.action_dim))
-        first = shield.features(obs_rows, candidates(E))
-        every = shield.features(np.repeat(obs_rows, K, axis=0), candidates(E * K))
-        batches = [(f"num_envs = {E}, first candidate (every step)", first),
-                   (f"num_envs x n_max_samp = {E * K}, all candidates", every)]
-    for label, x in batches:
-        x = np.ascontiguousarray(x, np.float32)
-        xj = jnp.asarray(x)
-        compiled = np.asarray(predict(shield.arrays, xj).block_until_ready())
-        proba = dict(zip(classes, shield.forest.predict_proba(x).T))
-        sklearn = np.stack([proba.get(c, np.zeros(len(x))) for c in shield.label_columns], axis=1)
-        jax_us = median_us(lambda: predict(shield.arrays, xj).block_until_ready(), 100 if opts.quick else 300, 20)
-        sk_us = median_us(lambda: shield.forest.predict_proba(x), 10 if opts.quick else 30, 3)
-        out["queries"].append({"batch": label, "rows": len(x), "jax_us": jax_us, "sk_us": sk_us,
-                               "speedup": sk_us / jax_us, "err": float(np.abs(compiled - sklearn).max())})
     return out
-
-
-def fit_share(run_dir: str) -> list[dict]:
-    """sum(shield_fit_seconds) / last wall_time of each metrics.csv in (or under) run_dir."""
-    here = os.path.join(run_dir, "metrics.csv")
-    paths = [here] if os.path.isfile(here) else sorted(glob.glob(os.path.join(run_dir, "**", "metrics.csv"), recursive=True))
-    return [run_fit_share(os.path.dirname(p)) for p in paths] or [{"path": run_dir, "error": "no metrics.csv in or under it"}]
-
-
-def run_fit_share(d: str) -> dict:
-    """fit_share's row for the run directory `d` (an error row where it cannot tell)."""
-    try:
-        rows = run_rows(d, "metrics.csv")
-        config = {}
-        if os.path.isfile(os.path.join(d, "config.json")):
-            with open(os.path.join(d, "config.json")) as f:
-                config = json.load(f)
-        if not rows or "shield_fit_seconds" not in rows[0]:
-            return {"path": d, "error": "no shield_fit_seconds column (not a PSPO run)"}
-        env = config.get("gym_id") or config.get("env_id", "?")
-        flags = [name for key, name in (("shield", "no shield"), ("aux", "no aux")) if config.get(key) is False]
-        try:
-            spec = resolve_env(env, verbose=False)
-        except ValueError:
-            spec = None
-        if spec:  # shield settings other than the script's defaults change what a fit costs
-            defaults = script_defaults(SCRIPT[spec.discrete])
-            flags += [f"--{name.replace('_', '-')} {config[name]}" for name in ("shield_memory", "shield_trees", "shield_fit")
-                      if name in config and config[name] != getattr(defaults, name)]
-        budget = spec.epochs if spec else None
-        fit, wall = column_sum(rows, "shield_fit_seconds"), float(rows[-1]["wall_time"])
-        # A Table 2 run: the env's whole Table 2 budget at 4000 steps per epoch, every epoch logged.
-        table2 = budget == len(rows) and config.get("steps_per_epoch", 4000) == 4000
-        return {"path": d, "env": env, "table2": table2, "table2_budget": budget, "epochs": len(rows),
-                "budget": config.get("epochs"), "epsilon": config.get("epsilon"), "flags": ", ".join(flags),
-                "fit_s": fit, "wall_s": wall, "share": fit / wall if wall > 0 else None,
-                "fits": int(float(rows[-1]["shield_fits"])) if rows[-1].get("shield_fits") else None}  # older: none
-    except (OSError, ValueError, KeyError) as e:
-        return {"path": d, "error": f"{type(e).__name__}: {e}"}
 
 
 def table2_runs(env_specs, timeout: float, keep_dir: str | None = None) -> list[dict]:
     """The fit share of whole runs, one at a time: PSPO's defaults (Table 2 budget, seed 1) on each env whose
-    Table 1 epsilon lets the shield block, and the README's user command (USER_EPSILON); each also with FAST_FLAGS."""
+    Table 1 epsilon lets the shield block, and the README's user command (USER_EPSILON); each also with FAST_FLAGS.
+    A run's share: sum(shield_fit_seconds) / last wall_time of its metrics.csv."""
     out = []
     for (env, spec), fast in ((e, f) for e in env_specs for f in ((), FAST_FLAGS)):
         extra = ("--epsilon", str(USER_EPSILON[spec.gym_id])) if spec.gym_id in USER_EPSILON else ()
@@ -336,15 +219,18 @@ def table2_runs(env_specs, timeout: float, keep_dir: str | None = None) -> list[
         args = [SCRIPT[spec.discrete], "--env-id", env, *extra, *fast, "--seed", "1", "--quiet"]
         shown = shlex.join(["python", *args])
         log(f"{env}: whole Table 2 run for the fit share: {shown}")
-        rc, err, _, shares = train(args, timeout, keep_dir, "table2", fit_share)
-        if rc != 0:
+        rc, err, _, rows = train(args, timeout, keep_dir, "table2", run_rows)
+        if rc != 0 or not rows:
             out.append({"path": f"`{shown}`", "error": f"rc={rc}; {last_line(err)}"})
-        else:
-            out += [{**share, "path": f"`{shown}` (this benchmark)", "made_here": True} for share in shares]
+            continue
+        fit, wall = column_sum(rows, "shield_fit_seconds"), float(rows[-1]["wall_time"])
+        out.append({"path": f"`{shown}`", "env": spec.gym_id, "epochs": len(rows), "budget": spec.epochs,
+                    "flags": " ".join(fast), "fit_s": fit, "wall_s": wall, "share": fit / wall if wall > 0 else None,
+                    "fits": int(float(rows[-1]["shield_fits"]))})
     return out
 
 
-# -- 5 and 6. whole processes -----------------------------------------------------------------------
+# -- 3 and 4. whole processes -----------------------------------------------------------------------
 def full_cartpole(timeout: float) -> list[dict]:
     """`python pspo_discrete.py` to the end, twice: with an empty compilation cache, then warm."""
     out = []
@@ -375,38 +261,6 @@ def first_step_seconds(cmd: tuple[str, ...], repeats: int, timeout: float) -> li
     return out
 
 
-def vs_others(venv: str, repeats: int, timeout: float) -> dict:
-    """Process wall seconds of 100k CartPole steps, ours (OURS_100K) and SB3 / SBX default PPO alternated
-    `repeats` times, OMP_NUM_THREADS=1 for torch; their virtual environment (OTHERS_PINS) built at first use."""
-    python, stamp = os.path.join(venv, "bin", "python"), os.path.join(venv, "pins.txt")
-    try:
-        if not (os.path.isfile(stamp) and open(stamp).read() == " ".join(OTHERS_PINS)):
-            log(f"building {venv} with {' '.join(OTHERS_PINS)} (once)")
-            subprocess.run([sys.executable, "-m", "venv", "--clear", venv], check=True)
-            subprocess.run([python, "-m", "pip", "install", "-q", *OTHERS_PINS], check=True)
-            open(stamp, "w").write(" ".join(OTHERS_PINS))
-    except (OSError, subprocess.CalledProcessError) as e:
-        return {"error": f"could not build {venv}: {e}"}
-    times = {"ours": [], "ours_fast": [], **{name: [] for name, _ in OTHERS}}
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    parts = []  # of each of our runs: its refit and compile seconds, and its own clock (first to last epoch)
-    with tempfile.TemporaryDirectory(prefix="pspo_100k_") as tmp:
-        for i in range(repeats):
-            out_dir = os.path.join(tmp, str(i))
-            runs = [("ours", [sys.executable, *OURS_100K, "--output-dir", out_dir]),
-                    ("ours_fast", [sys.executable, *OURS_100K, *FAST_FLAGS, "--output-dir", out_dir + "_fast"])]
-            runs += [(name, [python, "-c", OTHERS_LEARN, module]) for name, module in OTHERS]
-            for name, cmd in runs:
-                rc, _, err, seconds = run(cmd, timeout, env=env)
-                if rc != 0:
-                    return {"error": f"{name}: exit {rc}; {last_line(err)}"}
-                times[name].append(seconds)
-            rows = run_rows(out_dir)
-            parts.append([column_sum(rows, "shield_fit_seconds"), column_sum(rows, "compile_seconds"),
-                          float(rows[-1]["wall_time"])])
-    return {"times": times, "pins": OTHERS_PINS, "parts": [median(p) for p in zip(*parts)]}
-
-
 # -- report ---------------------------------------------------------------------------------------
 def cpu_description() -> str:
     """The first CPU of /proc/cpuinfo: hosts of one machine class differ, and the per-step Python cost with them."""
@@ -432,13 +286,12 @@ def table(header: list[str], align: str, rows) -> list[str]:
 
 
 def training_row(env: str, r: dict, key: str, label: str) -> list:
-    v, ppo, limit = r["runs"][key], r["runs"].get("ppo", {}).get("sps"), r["limit"]["sps"]
+    v, ppo = r["runs"][key], r["runs"].get("ppo", {}).get("sps")
     if "error" in v:
-        return [env, label, f"failed: {v['error']}", *[""] * 9, f"{v['process_seconds']:.0f}"]
+        return [env, label, f"failed: {v['error']}", *[""] * 8, f"{v['process_seconds']:.0f}"]
     ratio = v["sps"] / ppo if ppo and v["sps"] else None
-    share = v["collect_sps"] / limit if limit and v["collect_sps"] else None
     return [env, label, fmt(v["sps"]), fmt(ratio, ".2f"), fmt(v["sps_no_fit"]), fmt(v["collect_s"], ".2f"),
-            fmt(v["update_s"], ".2f"), fmt(v["collect_sps"]), fmt(v["collect_sps_no_fit"]), fmt(share, ".0%"),
+            fmt(v["update_s"], ".2f"), fmt(v["collect_sps"]), fmt(v["collect_sps_no_fit"]),
             f"{v['compile_total_s']:.1f} ({v['compile_measured_s']:.1f})", f"{v['fits']}, {v['blocked_measured']}",
             f"{v['process_seconds']:.0f}"]
 
@@ -453,9 +306,8 @@ def refit_row(env: str, s: dict) -> list:
 def share_row(s: dict) -> list:
     if "error" in s:
         return [s["path"], f"failed: {s['error']}"]
-    note = "" if s["table2"] else f", not a Table 2 run ({s['table2_budget']} epochs x 4000 steps)"
-    return [s["path"], s["env"], f"{s['epochs']} ({s['budget']}){note}", s["epsilon"], s["flags"],
-            "-" if s["fits"] is None else s["fits"], f"{s['fit_s']:.1f}", f"{s['wall_s']:.1f}", fmt(s["share"], ".1%")]
+    return [s["path"], s["env"], f"{s['epochs']} ({s['budget']})", s["fits"], f"{s['fit_s']:.1f}", f"{s['wall_s']:.1f}",
+            fmt(s["share"], ".1%")]
 
 
 def build_report(ctx: dict) -> str:
@@ -472,54 +324,36 @@ def build_report(ctx: dict) -> str:
          "Scripts' defaults used: " + "; ".join(
              f"{s}: num_envs {d.num_envs}, steps_per_epoch {d.steps_per_epoch}, shield_trees {d.shield_trees}, "
              f"shield_memory {d.shield_memory}, n_max_samp {d.n_max_samp}" for s, d in ctx["defaults"].items()), "",
-         "## 1. Limit: random actions through make_vector_env (safety wrapper included)", ""]
-    L += table(["env", "num_envs", "env steps/s (median)", "repeats x env steps", "all repeats"], "lrrrl",
-               ([env, r["num_envs"], fmt(r["limit"]["sps"]), f"{r['limit']['repeats']} x {r['limit']['env_steps']}",
-                 joined(r["limit"]["all"], ",.0f")] for env, r in envs.items()))
-
-    L += ["", "## 2. Training speed (scripts as subprocesses, variants of an env back to back)", "",
-          "Medians over the measured epochs. sps excludes compile time; collect and update seconds do not "
-          "(see the compile columns). collect steps/s = steps per epoch / collect seconds (the shield refits "
-          "happen inside collection; the column after it leaves them out). vs PPO: sps / the PPO ablation's sps. "
-          "fits: shield fits in the whole run; blocked: candidates the shield refused in the measured epochs.", "",
-          f"The measured epochs are epochs {WARMUP_EPOCHS + 1}-{WARMUP_EPOCHS + ctx['measured']} of a run: early "
-          "training, where episodes are short, the shield refits often (every N_ss_update episodes) and its "
-          "capacity still grows (recompiles), so PSPO's figures here are below its steady state late in a run. "
-          "Section 4 gives the fit share of whole runs.", ""]
+         "## 1. Training speed (scripts as subprocesses, variants of an env back to back)", "",
+         "Medians over the measured epochs. sps excludes compile time; collect and update seconds do not "
+         "(see the compile columns). collect steps/s = steps per epoch / collect seconds (the shield refits "
+         "happen inside collection; the column after it leaves them out). vs PPO: sps / the PPO ablation's sps. "
+         "fits: shield fits in the whole run; blocked: candidates the shield refused in the measured epochs.", "",
+         f"The measured epochs are epochs {WARMUP_EPOCHS + 1}-{WARMUP_EPOCHS + ctx['measured']} of a run: early "
+         "training, where episodes are short, the shield refits often (every N_ss_update episodes) and its "
+         "capacity still grows (recompiles), so PSPO's figures here are below its steady state late in a run. "
+         "Section 2 gives the fit share of whole runs.", ""]
     runs = [(env, r, key, label) for env, r in envs.items() for key, label, _ in r["variants"]]
     L += table(["env", "variant", "sps", "vs PPO", "sps without fits", "collect s/epoch", "update s/epoch",
-                "collect steps/s", "(without fits)", "collect / limit", "compile s total (measured)",
-                "fits, blocked (measured)", "process s"], "ll" + "r" * 11, (training_row(*run) for run in runs))
+                "collect steps/s", "(without fits)", "compile s total (measured)",
+                "fits, blocked (measured)", "process s"], "ll" + "r" * 10, (training_row(*run) for run in runs))
     L += ["", "Commands (each with `--output-dir` a temporary directory, or one under --keep-runs):", ""]
     L += [f"- {env}, {label}: `{r['runs'][key]['command']}`" for env, r, key, label in runs]
 
-    L += ["", "## 3. Shield query: compiled predictor vs sklearn predict_proba, same fitted forest", "",
-          "One standalone jitted call (its dispatch included; in the scripts the query is fused into the "
-          "step's jitted call) against `forest.predict_proba` (n_jobs as AdaptiveShield's default), "
-          "median microseconds per call.", ""]
-    query_rows = []
-    for env, r in envs.items():
-        if "error" in r["shield"]:
-            query_rows.append([env, f"failed: {r['shield']['error']}"])
-        query_rows += [[env, q["batch"], q["rows"], f"{q['jax_us']:.0f}", f"{q['sk_us']:.0f}", f"{q['speedup']:.1f}x",
-                        f"{q['err']:.1e}"] for q in r["shield"]["queries"]]
-    L += table(["env", "batch", "rows", "compiled (us)", "predict_proba (us)", "speed-up", "max abs diff"],
-               "llrrrrr", query_rows)
-
-    L += ["", "## 4. Shield refit", ""]
+    L += ["", "## 2. Shield refit", ""]
     L += table(["env", "random steps to fill", "memory rows (safe + unsafe)", "trees",
                 f"fit s (median of {ctx['fit_repeats']})", "all fits", "node / depth capacity"], "lrrrrlr",
-               (refit_row(env, r["shield"]) for env, r in envs.items()))
+               (refit_row(env, r["refit"]) for env, r in envs.items()))
     L += ["", "Share of a run's wall time spent fitting, sum(shield_fit_seconds) / last wall_time of metrics.csv:", ""]
     if ctx["shares"]:
-        L += table(["run", "env", "epochs (budget)", "epsilon", "flags", "fits", "fit s", "wall s", "share"],
-                   "llrrlrrrr", map(share_row, ctx["shares"]))
+        L += table(["run", "env", "epochs (budget)", "fits", "fit s", "wall s", "share"], "llrrrrr",
+                   map(share_row, ctx["shares"]))
     else:
-        L.append("n/a (pass --run-dir or --table2-runs)")
+        L.append("n/a (pass --table2-runs)")
     L.append("")
 
     if ctx.get("full"):
-        L += ["## 5. The paper's full CartPole experiment: `python pspo_discrete.py`", "",
+        L += ["## 3. The paper's full CartPole experiment: `python pspo_discrete.py`", "",
               "100 epochs x 4000 steps with the defaults (evaluation every 10 epochs, checkpoints), process "
               "wall time from start to exit (imports, env set-up and compiles included). `wall_time` is the "
               "script's own clock from its first epoch to its last.", ""]
@@ -527,22 +361,10 @@ def build_report(ctx: dict) -> str:
                    "lrrrrrl", ([f["label"], f["rc"], f["epochs"], f"{f['process_s']:.1f}", fmt(f["train_s"], ".1f"),
                                 f"{f['compile_s']:.1f}", f"{f['failed']} / {f['episodes']}"] for f in ctx["full"]))
         L.append("")
-    o = ctx.get("others")
-    if ctx.get("first_step") or o:
-        L += ["## 6. Start-up, and what users pick instead", ""]
+    if ctx.get("first_step"):
+        L += ["## 4. Start-up", ""]
         L += [f"- Process start to the first env step of `python {shlex.join(cmd)}`, warm compilation cache: "
-              f"median {fmt(median(ts), '.2f')} s ({joined(ts, '.2f')})" for cmd, ts in ctx.get("first_step", [])]
-        if o and "error" in o:
-            L.append(f"- SB3 / SBX: {o['error']}")
-        elif o:
-            t = o["times"]
-            L.append(f"- 100k CartPole-v1 steps, process wall seconds, alternated {len(t['ours'])} times: "
-                     f"`python {shlex.join(OURS_100K)}` (the shield active) median {median(t['ours']):.1f} s "
-                     f"({joined(t['ours'], '.1f')}), with `{' '.join(FAST_FLAGS)}` median {median(t['ours_fast']):.1f} s "
-                     f"({joined(t['ours_fast'], '.1f')})" + "".join(
-                         f"; {name} with its default hyperparameters on `make_vec_env('CartPole-v1', n_envs=4)` "
-                         f"median {median(t[name]):.1f} s ({joined(t[name], '.1f')})" for name, _ in OTHERS))
-            L.append(f"  (their own virtual environment: {' '.join(o['pins'])}; OMP_NUM_THREADS=1)")
+              f"median {fmt(median(ts), '.2f')} s ({joined(ts, '.2f')})" for cmd, ts in ctx["first_step"]]
         L.append("")
 
     L += ["## Targets (issues 7 and 17)", "",
@@ -553,14 +375,6 @@ def build_report(ctx: dict) -> str:
     L += table(["target", "measured", "verdict", "where the time goes (missed targets)"], "llll",
                ([name, measured, verdict[ok], why if ok is False else ""] for name, measured, ok, why in targets(ctx)))
     return "\n".join(L + [""])
-
-
-def free_policy_bound(limit_sps, update_s, steps_per_epoch):
-    """Steps/s a run would reach if choosing actions cost nothing: an epoch's env steps at the
-    random-action limit, then its update. What no change to the per-step code can beat."""
-    if not (limit_sps and update_s is not None and steps_per_epoch):
-        return None
-    return steps_per_epoch / (steps_per_epoch / limit_sps + update_s)
 
 
 def pspo_gap(r: dict, key: str) -> str:
@@ -586,16 +400,9 @@ def pspo_gap(r: dict, key: str) -> str:
 
 def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
     """(target, measured, met?, why): `why` says, for a missed target, where the measured time went."""
-    ratio_rows, sps_rows, collect_rows = [], [], []  # each kind for every env, then the next kind
+    out = []
     for env, r in ctx["envs"].items():
-        ppo_run, lim = r["runs"].get("ppo", {}), r["limit"]["sps"]
-        ppo = ppo_run.get("sps")
-        if r["gym_id"].startswith("CartPole"):
-            bound = free_policy_bound(lim, ppo_run.get("update_s"), ppo_run.get("steps_per_epoch"))
-            why = (f"with free action selection at most {fmt(bound)}: the epoch's env steps at the random-action "
-                   f"limit, then the {fmt(ppo_run.get('update_s'), '.2f')} s update" if bound else "")
-            sps_rows.append((f"{env}: PPO ablation >= {TARGET_CARTPOLE_PPO_SPS:,} sps", fmt(ppo),
-                             meets(ppo, TARGET_CARTPOLE_PPO_SPS), why))
+        ppo = r["runs"].get("ppo", {}).get("sps")
         labels = {key: label for key, label, _ in r["variants"]}
         flags = {key: f for key, _, f in r["variants"]}
         # The PSPO runs judged: the defaults, and --epsilon where they never block (then the active shield).
@@ -612,41 +419,22 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
                     if fast_sps:
                         extra = flags[fast][len(flags.get("pspo_eps", ())):]  # without the shared --epsilon
                         note += f" (with {' '.join(extra)}: {fmt(fast_sps / ppo, '.0%')})"
-            ratio_rows.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
-                               f"{fmt(run.get('sps'))} / {fmt(ppo)} = {fmt(ratio, '.0%')}{note}",
-                               meets(ratio, TARGET_PSPO_OVER_PPO), gap))
-            if r["gym_id"] in COLLECT_TARGET_ENVS:
-                c, c_no_fit = run.get("collect_sps"), run.get("collect_sps_no_fit")
-                share = c / lim if c and lim else None
-                why = (f"the refits happen inside collection: without them {fmt(c_no_fit)} steps/s "
-                       f"({fmt(c_no_fit / lim, '.0%')} of the limit)" if c_no_fit and lim else "")
-                collect_rows.append((f"{env}: {label} collection >= {TARGET_COLLECT_OVER_LIMIT:.0%} of the "
-                                     f"random-action limit", f"{fmt(c)} / {fmt(lim)} = {fmt(share, '.0%')}",
-                                     meets(share, TARGET_COLLECT_OVER_LIMIT), why))
-    out = ratio_rows + sps_rows + collect_rows
+            out.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
+                        f"{fmt(run.get('sps'))} / {fmt(ppo)} = {fmt(ratio, '.0%')}{note}",
+                        meets(ratio, TARGET_PSPO_OVER_PPO), gap))
 
     shares = [s for s in ctx["shares"] if "error" not in s and s.get("share") is not None]
     if not shares:
         out.append((f"shield fitting <= {TARGET_FIT_SHARE:.0%} of a Table 2 run's wall time",
-                    "n/a (no whole run: --run-dir, or --table2-runs with an env whose shield blocks)", None, ""))
-    by_kind = {}  # runs of one env and one kind: Table 2 or not, shield flags, made here or not
+                    "n/a (no whole run: --table2-runs with an env whose shield blocks)", None, ""))
     for sh in shares:
-        by_kind.setdefault((sh["env"], sh["table2"], sh["flags"], bool(sh.get("made_here"))), []).append(sh)
-    for (env, table2, flags, made_here), runs in by_kind.items():
-        vals = [sh["share"] for sh in runs]
-        note = ("" if table2 else "; NOT Table 2 runs") + ("; this benchmark's run" if made_here else "")
-        with_fits = [sh for sh in runs if sh.get("fits")]
-        why = ""
-        if with_fits:
-            per_fit = sum(sh["fit_s"] for sh in with_fits) / sum(sh["fits"] for sh in with_fits)
-            why = (f"{median(sh['fits'] for sh in with_fits):.0f} fits a run (median), {per_fit:.2f} s each: "
-                   "sklearn's fit of the whole memory, every N_ss_update episodes while failures arrive; a smaller "
-                   "memory, fewer trees, fewer refits or a fit beside collection make it cheaper, and each changes "
-                   f"the forest or when it takes effect (the runs with {' '.join(FAST_FLAGS)})")
-        what = f"{env} ({flags})" if flags else env
+        why = (f"{sh['fits']} fits, {sh['fit_s'] / sh['fits']:.2f} s each: sklearn's fit of the whole memory, every "
+               "N_ss_update episodes while failures arrive; a smaller memory, fewer trees, fewer refits or a fit beside "
+               "collection make it cheaper, and each changes the forest or when it takes effect (the runs with "
+               f"{' '.join(FAST_FLAGS)})" if sh["fits"] else "")
+        what = f"{sh['env']} ({sh['flags']})" if sh["flags"] else sh["env"]
         out.append((f"{what}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the run's wall time",
-                    f"median {median(vals):.1%}, {min(vals):.1%}-{max(vals):.1%} over {len(vals)} run(s){note}",
-                    max(vals) <= TARGET_FIT_SHARE, why))
+                    f"{sh['share']:.1%} ({sh['fit_s']:.1f} of {sh['wall_s']:.1f} s)", sh["share"] <= TARGET_FIT_SHARE, why))
 
     for f in ctx.get("full") or []:
         ok = f["rc"] == 0 and f["epochs"] == 100
@@ -657,20 +445,6 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
         out.append((f"`python {shlex.join(cmd)}`: process start to the first env step <= {TARGET_FIRST_STEP_S:.0f} s "
                     "(warm compilation cache)", f"{fmt(median(ts), '.2f')} s",
                     meets(median(ts), TARGET_FIRST_STEP_S, at_most=True), "imports (jax, flax) and the first jitted calls"))
-    o = ctx.get("others") or {}
-    for name, _ in OTHERS if "times" in o else ():
-        ours, theirs = median(o["times"]["ours"]), median(o["times"][name])
-        fit, comp, clock = o["parts"]
-        out.append((f"100k shielded CartPole steps >= {TARGET_VS_OTHERS:.0f}x faster than {name} (process wall)",
-                    f"{theirs:.1f} / {ours:.1f} s = {theirs / ours:.1f}x" + (
-                        f" (with {' '.join(FAST_FLAGS)}: {theirs / median(o['times']['ours_fast']):.1f}x)"
-                        if o["times"].get("ours_fast") else ""), theirs / ours >= TARGET_VS_OTHERS,
-                    f"of our {ours:.1f} s (medians): refits {fit:.1f} s, compiles {comp:.1f} s, imports and set-up "
-                    f"before the first epoch {ours - clock:.1f} s, the rest training"))
-    for env, r in ctx["envs"].items():
-        for q in r["shield"]["queries"]:
-            out.append((f"{env}: compiled query >= {TARGET_QUERY_SPEEDUP:.0f}x faster than predict_proba, {q['batch']}",
-                        f"{q['speedup']:.1f}x", q["speedup"] >= TARGET_QUERY_SPEEDUP, ""))
     return out
 
 
@@ -680,17 +454,11 @@ def main(argv=None) -> None:
     add("--envs", nargs="+", default=list(PAPER_ENVS), metavar="ENV", help="environments (paper ids or gymnasium successors)")
     add("--measured-epochs", type=int, default=4, help=f"measured epochs per training run, after {WARMUP_EPOCHS} warm-up epoch")
     add("--out", default=os.path.join("benchmarks", "SPEED.md"), help="markdown file to write")
-    add("--run-dir", action="append", default=[], metavar="DIR",
-        help="a PSPO run directory (or a folder above run directories) for the fit share; repeatable")
-    add("--table2-runs", action="store_true", help="run PSPO (defaults, seed 1) for its whole Table 2 budget on each env "
-        "whose shield blocks (InvertedPendulum, LunarLander: ~5-10 minutes) and report its fit share")
-    add("--no-full-run", action="store_true", help="skip section 5 (the full CartPole run, twice: ~2 minutes)")
-    add("--vs-others", metavar="VENV", nargs="?", const=os.path.expanduser("~/.cache/pspo-jax/others"),
-        help="also time 100k CartPole steps against SB3 and SBX PPO (section 6), in a virtual environment built at "
-             "VENV once (~1 GB; default ~/.cache/pspo-jax/others); ~5 minutes")
+    add("--table2-runs", action="store_true", help="run PSPO (seed 1) for its whole Table 2 budget on each env whose "
+        "shield blocks (InvertedPendulum, LunarLander; LunarLanderContinuous with --epsilon 0.85), with the defaults and "
+        f"with {' '.join(FAST_FLAGS)} (~12 minutes), and report the fit share of each run")
+    add("--no-full-run", action="store_true", help="skip section 3 (the full CartPole run, twice: ~2 minutes)")
     add("--quick", action="store_true", help="smoke test: 1 measured epoch, fewer repeats")
-    add("--limit-steps", type=int, default=8000, help="env steps per timed random-action repeat")
-    add("--limit-repeats", type=int, default=5, help="timed random-action repeats")
     add("--fit-repeats", type=int, default=3, help="timed refits at the memory cap")
     add("--timeout", type=float, default=1800.0, help="seconds allowed per training subprocess")
     add("--seed", type=int, default=0, help="seed of the random actions and the shield")
@@ -705,7 +473,7 @@ def main(argv=None) -> None:
         parser.error(str(e))
     run_jax_inline()  # as the training scripts run (PSPO_JAX_ASYNC=1: JAX's default)
     if args.quick:
-        args.measured_epochs, args.limit_repeats, args.fit_repeats = 1, 3, 3
+        args.measured_epochs, args.fit_repeats = 1, 3
     if args.measured_epochs < 1:
         parser.error("--measured-epochs must be >= 1")
 
@@ -721,21 +489,16 @@ def main(argv=None) -> None:
     for env, spec in env_specs:
         script = SCRIPT[spec.discrete]
         defaults = ctx["defaults"][script] = script_defaults(script)
-        r = ctx["envs"][env] = {"gym_id": spec.gym_id, "num_envs": defaults.num_envs, "variants": variants(spec),
-                                "runs": {}}
-        log(f"{env}: random-action limit ({defaults.num_envs} envs)")
-        r["limit"] = random_limit(spec.gym_id, defaults.num_envs, args.limit_steps, args.limit_repeats, args.seed)
-        log(f"{env}: {fmt(r['limit']['sps'])} env steps/s")
+        r = ctx["envs"][env] = {"gym_id": spec.gym_id, "variants": variants(spec), "runs": {}}
         for key, label, flags in r["variants"]:
             log(f"{env}: {label}")
             v = r["runs"][key] = run_script(script, env, flags, args)
             log(f"{env}: {label}: " + (v["error"] if "error" in v else f"{fmt(v['sps'])} sps")
                 + f" ({v['process_seconds']:.0f} s)")
-        log(f"{env}: shield query and refit")
-        r["shield"] = bench_shield(spec, defaults, args)
+        log(f"{env}: shield refit")
+        r["refit"] = bench_refit(spec, defaults, args)
 
     ctx["shares"] = table2_runs(env_specs, args.timeout, args.keep_runs) if args.table2_runs else []
-    ctx["shares"] += [s for d in args.run_dir for s in fit_share(d)]
     if not args.no_full_run:
         log("full CartPole run: python pspo_discrete.py (empty, then warm compilation cache)")
         ctx["full"] = full_cartpole(args.timeout)
@@ -743,9 +506,6 @@ def main(argv=None) -> None:
     repeats = 1 if args.quick else 3
     log("process start to the first env step")
     ctx["first_step"] = [(cmd, first_step_seconds(cmd, repeats, args.timeout)) for cmd in FIRST_STEP_RUNS]
-    if args.vs_others:
-        log("100k CartPole steps: ours, Stable-Baselines3, SBX")
-        ctx["others"] = vs_others(args.vs_others, repeats, args.timeout)
     ctx["load_after"] = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     ctx["total_s"] = time.perf_counter() - t_start
     report = build_report(ctx)

@@ -24,7 +24,7 @@ import optax
 from shield.envs import EnvSpecError
 
 HORIZON, BLOCK, SEQUENCES = 50, 5, 32  # 32 sampled sequences of 10 held blocks of 5 steps per state
-LAYERS, HIDDEN = 1, 128  # the model: one hidden layer (screened: as good as two, 7x cheaper to plan with)
+LAYERS, HIDDEN = 1, 128  # the model: one hidden layer, ~7x fewer multiply-adds a planning step than two
 SLOTS = 4  # states planned for at one env step: the first SLOTS envs that fall back (static shapes)
 
 

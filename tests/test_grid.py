@@ -94,7 +94,7 @@ def test_status_fresh_interrupted_finished(tmp_path):
     assert s.state == "fresh" and s.stale == (stale,)
     run = make_run(seed_dir, "b", logged=[1], ckpt_epoch=1)
     s = rg.run_status(seed_dir, 2)
-    assert (s.state, s.run_dir, s.epoch, s.logged, s.stale) == ("interrupted", run, 1, 1, (stale,))
+    assert (s.state, s.run_dir, s.epoch, s.stale) == ("interrupted", run, 1, (stale,))
     make_run(seed_dir, "b", logged=[1, 2], ckpt_epoch=1)  # epoch 2 logged, killed before its checkpoint
     assert rg.run_status(seed_dir, 2).state == "interrupted"
     make_run(seed_dir, "b", logged=[1, 2], ckpt_epoch=2)

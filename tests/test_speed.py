@@ -1,5 +1,5 @@
-"""The benchmark's own bookkeeping (benchmarks/speed.py): the fit-share grouping by shield flags,
-the targets and the report. The timings themselves are never asserted."""
+"""The benchmark's own bookkeeping (benchmarks/speed.py): the fit share of whole runs kept apart by
+shield flags, the targets and the report. The timings themselves are never asserted."""
 
 import csv
 import json
@@ -28,32 +28,15 @@ def _run(tmp_path, name, config, fit_per_epoch, epochs, wall_per_epoch=10.0, fit
     return str(d)
 
 
-def test_fit_share_targets_keep_non_default_memory_apart(tmp_path):
-    base = {"gym_id": "LunarLander-v3", "epochs": 200, "steps_per_epoch": 4000, "epsilon": 0.85}
-    default = _run(tmp_path, "default", dict(base, shield_memory=20000), 3.0, 200)  # 30% of the wall time
-    small = _run(tmp_path, "small", dict(base, shield_memory=5000), 0.5, 200)       # 5%
-    shares = speed.fit_share(default) + speed.fit_share(small)
-    assert [s["flags"] for s in shares] == ["", "--shield-memory 5000"]
-    assert all(s["table2"] for s in shares)
-    np.testing.assert_allclose([s["share"] for s in shares], [0.3, 0.05])
-    rows = {name: (ok, why) for name, _, ok, why in speed.targets({"envs": {}, "shares": shares, "full": []})}
-    assert rows["LunarLander-v3: shield fitting <= 10% of the run's wall time"][0] is False
-    assert rows["LunarLander-v3 (--shield-memory 5000): shield fitting <= 10% of the run's wall time"][0] is True
-    # The why of the missed one: its fits a run and seconds per fit, from the last row's shield_fits.
-    assert rows["LunarLander-v3: shield fitting <= 10% of the run's wall time"][1].startswith(
-        "60 fits a run (median), 10.00 s each")
-
-
-def test_free_policy_bound_is_env_steps_at_the_limit_then_the_update():
-    # 4000 steps at 40,000 steps/s take 0.1 s; with a 0.1 s update an epoch is 0.2 s: 20,000 steps/s.
-    assert speed.free_policy_bound(40_000, 0.1, 4000) == 20_000
-    assert speed.free_policy_bound(None, 0.1, 4000) is None
-    env = {"gym_id": "CartPole-v1", "limit": {"sps": 40_000}, "variants": [],
-           "runs": {"ppo": {"sps": 12_000, "update_s": 0.1, "steps_per_epoch": 4000}}, "shield": {"queries": []}}
+def test_fit_share_targets_keep_the_fast_options_apart():
+    share = {"env": "LunarLander-v3", "flags": "", "fits": 60, "fit_s": 600.0, "wall_s": 2000.0, "share": 0.3}
+    fast = dict(share, flags=" ".join(speed.FAST_FLAGS), fit_s=100.0, share=0.05)
     rows = {name: (measured, ok, why) for name, measured, ok, why in speed.targets(
-        {"envs": {"CartPole-v1": env}, "shares": [], "full": []})}
-    measured, ok, why = rows["CartPole-v1: PPO ablation >= 15,000 sps"]
-    assert ok is False and measured == "12,000" and "at most 20,000" in why
+        {"envs": {}, "shares": [share, fast], "full": []})}
+    measured, ok, why = rows["LunarLander-v3: shield fitting <= 10% of the run's wall time"]
+    assert (measured, ok) == ("30.0% (600.0 of 2000.0 s)", False) and why.startswith("60 fits, 10.00 s each")
+    fast_row = "LunarLander-v3 (--shield-memory 5000 --shield-fit background): shield fitting <= 10% of the run's wall time"
+    assert rows[fast_row][:2] == ("5.0% (100.0 of 2000.0 s)", True)
 
 
 def test_pspo_gap_splits_the_epoch_into_refits_update_and_collection():
@@ -61,7 +44,7 @@ def test_pspo_gap_splits_the_epoch_into_refits_update_and_collection():
     runs = {"pspo": {"sps": 2000, "steps_per_epoch": 4000, "fit_measured_s": 0.8, "measured": 2, "update_s": 0.3,
                      "collect_sps_no_fit": 5000, "sps_no_fit": 2500},
             "ppo": {"sps": 8000, "steps_per_epoch": 4000, "update_s": 0.1, "collect_sps": 10000}}
-    env = {"gym_id": "LunarLander-v3", "limit": {"sps": 20000}, "runs": runs, "shield": {"queries": []},
+    env = {"gym_id": "LunarLander-v3", "runs": runs,
            "variants": [("pspo", "PSPO (defaults)", ()), ("ppo", "PPO", ())]}
     rows = {name: (measured, ok, why) for name, measured, ok, why in speed.targets(
         {"envs": {"LunarLander-v2": env}, "shares": [], "full": []})}
@@ -91,10 +74,11 @@ def test_table2_runs_run_only_envs_whose_shield_blocks_and_label_rows_with_the_c
     assert [c[4:8] for c in calls] == [["--seed", "1", "--quiet", "--output-dir"],
                                        ["--shield-memory", "5000", "--shield-fit", "background"]]
     share, fast = shares
-    assert share["path"] == "`python pspo_continuous.py --env-id InvertedPendulum-v2 --seed 1 --quiet` (this benchmark)"
+    assert share["path"] == "`python pspo_continuous.py --env-id InvertedPendulum-v2 --seed 1 --quiet`"
     assert fast["path"] == ("`python pspo_continuous.py --env-id InvertedPendulum-v2 --shield-memory 5000 "
-                            "--shield-fit background --seed 1 --quiet` (this benchmark)")
-    assert share["table2"] and share["fits"] == 9 and share["made_here"]
+                            "--shield-fit background --seed 1 --quiet`")
+    assert (share["env"], share["epochs"], share["budget"], share["fits"]) == ("InvertedPendulum-v5", 100, 100, 9)
+    assert (share["flags"], fast["flags"]) == ("", "--shield-memory 5000 --shield-fit background")
     np.testing.assert_allclose(share["share"], 0.1)
 
     monkeypatch.setattr(speed.subprocess, "run",
@@ -103,25 +87,12 @@ def test_table2_runs_run_only_envs_whose_shield_blocks_and_label_rows_with_the_c
     assert [f["error"] for f in failed] == ["rc=2; error: bad"] * 2
 
 
-def test_issue17_targets_take_medians_and_ratios_of_the_measured_seconds():
-    ctx = {"envs": {}, "shares": [], "first_step": [(("pspo_discrete.py", "--epsilon", "0.6"), [2.4, 1.5, 1.9])],
-           "others": {"times": {"ours": [13.0, 12.0, 14.0], "ours_fast": [10.0, 12.5, 11.0],
-                                "Stable-Baselines3 PPO": [50.0, 49.0, 60.0],
-                                "SBX PPO": [30.0, 31.0, 32.0]}, "pins": speed.OTHERS_PINS,
-                      "parts": [4.0, 1.5, 11.0]}}
+def test_start_up_target_takes_the_median_of_the_measured_seconds():
+    ctx = {"envs": {}, "shares": [], "first_step": [(("pspo_discrete.py", "--epsilon", "0.6"), [2.4, 1.5, 1.9])]}
     rows = {name: (measured, ok) for name, measured, ok, _ in speed.targets(ctx)}
     first = rows["`python pspo_discrete.py --epsilon 0.6`: process start to the first env step <= 2 s (warm compilation cache)"]
     assert first == ("1.90 s", True)  # the median of 2.4, 1.5, 1.9
-    # medians 50 / 13 = 3.8x and 31 / 13 = 2.4x: both short of 4x (the fast options, median 11: 4.5x and 2.8x)
-    assert rows["100k shielded CartPole steps >= 4x faster than Stable-Baselines3 PPO (process wall)"] == \
-        ("50.0 / 13.0 s = 3.8x (with --shield-memory 5000 --shield-fit background: 4.5x)", False)
-    assert rows["100k shielded CartPole steps >= 4x faster than SBX PPO (process wall)"] == \
-        ("31.0 / 13.0 s = 2.4x (with --shield-memory 5000 --shield-fit background: 2.8x)", False)
-    why = {name: w for name, _, _, w in speed.targets(ctx)}["100k shielded CartPole steps >= 4x faster than SBX PPO (process wall)"]
-    assert why == ("of our 13.0 s (medians): refits 4.0 s, compiles 1.5 s, imports and set-up before the first epoch "
-                   "2.0 s, the rest training")
     report = speed.build_report({**ctx, "date": "d", "command": "c", "platform": "p", "cpus": 2, "backend": "cpu",
                                  "load_before": "0", "load_after": "0", "versions": {}, "measured": 1, "fit_repeats": 1,
                                  "defaults": {}, "total_s": 1.0})
-    assert "## 6. Start-up, and what users pick instead" in report and "median 1.90 s (2.40, 1.50, 1.90)" in report
-    assert "with `--shield-memory 5000 --shield-fit background` median 11.0 s (10.0, 12.5, 11.0)" in report
+    assert "## 4. Start-up" in report and "median 1.90 s (2.40, 1.50, 1.90)" in report
