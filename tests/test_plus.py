@@ -235,20 +235,19 @@ def test_shield_init_blocks_from_the_first_step_and_bad_paths_get_one_line(scrip
                                               str(tmp_path / out), *flags], capture_output=True, text=True, timeout=300)
     assert run("earlier", "--n-ss-update", "3").returncode == 0
     (earlier,) = [str(p) for p in (tmp_path / "earlier").iterdir()]
-    rows = {}
-    for out, flags in (("fresh", []), ("init", ["--shield-init", earlier]),
-                       ("recovery", ["--shield-init", earlier, "--recovery", "model"])):
-        assert run(out, *flags).returncode == 0  # the Table 1 N_ss_update: no refit in this short epoch
-        (d,) = (tmp_path / out).iterdir()
-        rows[out] = list(csv.DictReader(open(d / "metrics.csv")))[0]
+    # The Table 1 N_ss_update: no refit in this short epoch, so without --shield-init nothing would be
+    # blocked (tests/test_shield.py::test_everything_allowed_before_any_unsafe_sample). With
+    # --recovery model too, whose model (fitted after the epoch) must travel with the saved shield.
+    proc = run("init", "--shield-init", earlier, "--recovery", "model")
+    assert proc.returncode == 0, proc.stderr
+    (d,) = (tmp_path / "init").iterdir()
+    row = list(csv.DictReader(open(d / "metrics.csv")))[0]
     unsafe_before = int(list(csv.DictReader(open(os.path.join(earlier, "metrics.csv"))))[-1]["shield_unsafe_samples"])
-    assert rows["fresh"]["shield_fits"] == "0" and rows["fresh"]["blocked_candidates"] == "0"
-    assert rows["init"]["shield_fits"] == "1" and int(rows["init"]["blocked_candidates"]) > 0
-    assert int(rows["init"]["shield_unsafe_samples"]) >= unsafe_before > 0
-    # --recovery model: this epoch's transitions are in the dynamics model saved with the shield, less the
-    # pairs that cross a reset (one per episode that ended before the epoch's last step)
-    (d,) = (tmp_path / "recovery").iterdir()
-    pairs, episodes = (320 // 16 - 1) * 16, int(rows["recovery"]["episodes"])
+    assert row["shield_fits"] == "1" and int(row["blocked_candidates"]) > 0
+    assert int(row["shield_unsafe_samples"]) >= unsafe_before > 0
+    # this epoch's transitions are in the dynamics model saved with the shield, less the pairs that
+    # cross a reset (one per episode that ended before the epoch's last step)
+    pairs, episodes = (320 // 16 - 1) * 16, int(row["episodes"])
     assert pairs - episodes <= AdaptiveShield.load(d / "shield.pkl").dynamics.seen <= pairs - episodes + 16
     # bad values: one line (ArgumentError) from validate, before main() makes the run directory
     module, other = (pd, pc) if script == "pspo_discrete.py" else (pc, pd)

@@ -148,7 +148,7 @@ def check_metrics(rows, epochs, steps):
             assert 0.0 <= float(r["eval_failure_rate"]) <= 1.0
 
 
-@pytest.mark.parametrize("env_id,extra", [("CartPole-v1", ["--epsilon", "0.5"]), ("LunarLander-v2", []),
+@pytest.mark.parametrize("env_id,extra", [("LunarLander-v2", []),  # CartPole at --epsilon 0.5: the test below
                                           ("CartPole-v1", ["--variant", "plus", "--substitute-update", "penalty"])])
 def test_smoke_run_writes_metrics_and_artifacts(tmp_path, env_id, extra):
     proc, out = run_script(tmp_path, "--env-id", env_id, *extra)
@@ -167,8 +167,11 @@ def test_same_seed_same_metrics_and_ablation_switches(tmp_path):
     a, out_a = run_script(tmp_path, *flags, name="a")
     b, out_b = run_script(tmp_path, *flags, name="b")
     assert a.returncode == 0 and b.returncode == 0, a.stderr + b.stderr
-    _, rows_a = read_metrics(out_a)
+    run_dir, rows_a = read_metrics(out_a)
     _, rows_b = read_metrics(out_b)
+    check_metrics(rows_a, 3, 200)
+    for f in ("config.json", "actor.msgpack", "critic.msgpack", "shield.pkl", "shield_rules.txt"):
+        assert os.path.getsize(os.path.join(run_dir, f)) > 0, f
     strip = lambda rows: [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
     assert strip(rows_a) == strip(rows_b)
     # The shield actually intervened at epsilon 0.5 once it had failures to learn from.
