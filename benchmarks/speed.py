@@ -1,12 +1,13 @@
-"""Speed of PSPO against its PPO ablation and its targets (issues 7 and 17), on the four paper environments.
+"""Speed of PSPO against its PPO ablation and its targets (issues 7, 17 and 23), on the four paper environments.
 
 Run by hand, never part of the tests:
 
     .venv/bin/python benchmarks/speed.py                        # all four envs, 4 measured epochs
     .venv/bin/python benchmarks/speed.py --envs CartPole-v1 --quick  # a smoke test (1 measured epoch)
-    .venv/bin/python benchmarks/speed.py --table2-runs          # + the fit share of whole runs made here
+    .venv/bin/python benchmarks/speed.py --whole-runs 2         # + whole Table 2 runs, PSPO and PPO side by side
+    .venv/bin/python benchmarks/speed.py --envs CartPole-v1 --quick --whole-runs 2 --epochs 1 --steps-per-epoch 256
 
-It prints the markdown report, written to --out as well (default benchmarks/SPEED.md, sections 1-4 and the
+It prints the markdown report, written to --out as well (default benchmarks/SPEED.md, sections 1-3 and the
 issues' targets: met or missed, and for a missed one where the measured time went).
 """
 
@@ -33,9 +34,8 @@ sys.path.insert(0, REPO)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shield import AdaptiveShield, make_vector_env, resolve_env, step_outcome  # noqa: E402
-from shield.runs import (ArgumentError, check_output_dir, check_output_file, package_versions,  # noqa: E402
-                         run_jax_inline)
+from shield import resolve_env  # noqa: E402
+from shield.runs import ArgumentError, check_output_dir, check_output_file, package_versions  # noqa: E402
 
 PAPER_ENVS = ("CartPole-v1", "LunarLander-v2", "InvertedPendulum-v2", "LunarLanderContinuous-v2")
 WARMUP_EPOCHS = 1
@@ -44,14 +44,18 @@ SMALL_MEMORY = 5000  # PSPO with this --shield-memory (safe reservoir) measured 
 FAST_FLAGS = ("--shield-memory", str(SMALL_MEMORY), "--shield-fit", "background")  # ... and fitted beside collection
 COMMON_FLAGS = ("--eval-every", "0", "--quiet", "--checkpoint-every", "0")
 SCRIPT = {True: "pspo_discrete.py", False: "pspo_continuous.py"}  # by EnvSpec.discrete
+PPO_FLAGS = ("--no-shield", "--no-aux")  # the PPO ablation, the paper's BASE1
+USER_FLAGS = ("--epsilon", "0.85")  # the README's user command on LunarLanderContinuous (Table 1's epsilon 1 never blocks)
 
-# Targets of issues 7 and 17: PSPO's sps against the PPO ablation's, the fit share of whole runs,
-# the user's full CartPole run (issue 7), process start to the first env step (issue 17).
+# Targets of issues 7, 17 and 23: PSPO's sps against the PPO ablation's in short runs (17), the fit share of
+# whole runs (17), the paper's whole CartPole run (7), process start to the first env step (17); whole runs
+# side by side (23): the user's command against its PPO ablation, PSPO+ against PPO on each env.
 TARGET_PSPO_OVER_PPO = 0.70
 TARGET_FIT_SHARE = 0.10
 TARGET_FULL_CARTPOLE_S = 60.0
 TARGET_FIRST_STEP_S = 2.0
-USER_EPSILON = {"LunarLanderContinuous-v3": 0.85}  # the README's user command: its whole run's fit share too
+TARGET_USER_OVER_PPO = 1.2
+TARGET_PLUS_OVER_PPO = 1.3
 FIRST_STEP_RUNS = (("pspo_discrete.py", "--epsilon", "0.6"),
                    ("pspo_continuous.py", "--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85"))
 # Process start to the first env step: the script runs until its vector env's first step, then exits.
@@ -94,30 +98,26 @@ def run(cmd: list[str], timeout: float, **kwargs) -> tuple[object, str, str, flo
     return rc, out, err, time.perf_counter() - start
 
 
-def train(args: list[str], timeout: float, keep_dir: str | None, prefix: str, read) -> tuple:
-    """Run `python ARGS --output-dir DIR`, DIR fresh under keep_dir (or temporary): (rc, stderr, seconds, read(DIR))."""
+def train(args: list[str], timeout: float, keep_dir: str | None, prefix: str) -> tuple:
+    """Run `python ARGS --output-dir DIR`, DIR fresh under keep_dir (or temporary): (rc, stderr, seconds, the
+    rows of the metrics.csv the script wrote there)."""
     if keep_dir is None:
         with tempfile.TemporaryDirectory(prefix=f"pspo_{prefix}_") as tmp:
-            return train(args, timeout, tmp, prefix, read)
+            return train(args, timeout, tmp, prefix)
     os.makedirs(keep_dir, exist_ok=True)
     out_dir = tempfile.mkdtemp(prefix=f"{prefix}_", dir=keep_dir)
     rc, _, err, seconds = run([sys.executable, *args, "--output-dir", out_dir], timeout)
-    return rc, err, seconds, read(out_dir)
+    paths = sorted(glob.glob(os.path.join(glob.escape(out_dir), "*", "metrics.csv")))
+    if not paths:
+        return rc, err, seconds, []
+    with open(paths[0], newline="") as f:
+        return rc, err, seconds, list(csv.DictReader(f))
 
 
 def last_line(text: str | None) -> str:
     """The last non-blank line of a process's stderr (its error message), at most 200 characters."""
     lines = [line for line in (text or "").strip().splitlines() if line.strip()]
     return lines[-1][:200] if lines else ""
-
-
-def run_rows(out_dir: str) -> list[dict]:
-    """The rows of the metrics.csv of the run a script wrote under `out_dir` (none if it wrote none)."""
-    paths = sorted(glob.glob(os.path.join(glob.escape(out_dir), "*", "metrics.csv")))
-    if not paths:
-        return []
-    with open(paths[0], newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def column_sum(rows, key) -> float:
@@ -145,14 +145,14 @@ def variants(spec) -> list[tuple[str, str, tuple[str, ...]]]:
             # ... and fitted in the background, in force at the next refit or the epoch's end (another change)
             shielded("pspo_mem_bg", *FAST_FLAGS),
             ("shield_only", "shield only (--no-aux)", ("--no-aux",)),
-            ("ppo", "PPO ablation / BASE1 (--no-shield --no-aux)", ("--no-shield", "--no-aux"))]
+            ("ppo", "PPO ablation / BASE1 (--no-shield --no-aux)", PPO_FLAGS)]
 
 
 def run_script(script: str, env_arg: str, flags: tuple[str, ...], opts) -> dict:
     """Run a training script for the warm-up and measured epochs; summarise the measured rows of its metrics.csv."""
     measured, epochs = opts.measured_epochs, WARMUP_EPOCHS + opts.measured_epochs
     args = [script, "--env-id", env_arg, "--epochs", str(epochs), *COMMON_FLAGS, *flags]
-    rc, err, seconds, rows = train(args, opts.timeout, opts.keep_runs, "run", run_rows)
+    rc, err, seconds, rows = train(args, opts.timeout, opts.keep_runs, "run")
     result = {"command": shlex.join(["python", *args]), "process_seconds": seconds}
     if rc != 0 or len(rows) < epochs:
         result["error"] = f"rc={rc}, {len(rows)} of {epochs} epochs; {last_line(err)}"
@@ -176,79 +176,70 @@ def run_script(script: str, env_arg: str, flags: tuple[str, ...], opts) -> dict:
     return result
 
 
-# -- 2. shield refit -----------------------------------------------------------------------------
-def bench_refit(spec, defaults, opts) -> dict:
-    """Refits of a shield with the script's defaults, fed random-action transitions through the
-    scripts' vector env until its safe reservoir is full (and it holds an unsafe sample)."""
-    E, seed, fit_repeats = defaults.num_envs, opts.seed, opts.fit_repeats
-    envs = make_vector_env(spec.gym_id, E, verbose=False)
-    space = envs.single_action_space
-    kind = {"n_actions": int(space.n)} if spec.discrete else {"action_dim": int(space.shape[0])}
-    shield = AdaptiveShield(envs.single_observation_space.shape[0], **kind, epsilon=spec.epsilon,
-                            n_estimators=defaults.shield_trees, memory_cap=defaults.shield_memory, seed=seed,
-                            max_depth=defaults.shield_max_depth, feature_names=list(spec.obs_names))
-    rng = np.random.default_rng(seed)
-    obs, _ = envs.reset(seed=seed)
-    steps = 0
-    while (shield.n_safe < shield.memory_cap or shield.n_unsafe == 0) and steps < 50 * defaults.shield_memory:
-        actions = (rng.integers(0, int(space.n), size=E) if spec.discrete
-                   else rng.uniform(space.low, space.high, size=(E, *space.shape)).astype(space.dtype))
-        next_obs, _, _, _, info = envs.step(actions)
-        shield.record(obs, actions, step_outcome(info, E)[0])
-        obs, steps = next_obs, steps + E
-    envs.close()
-    out = {"random_steps": steps, "safe": shield.n_safe, "unsafe": shield.n_unsafe, "trees": shield.n_estimators}
-    if shield.n_unsafe == 0:
-        out["error"] = f"no unsafe transition in {steps} random steps"
-        return out
-    fits = [shield.fit() for _ in range(fit_repeats)]  # at the memory cap
-    out["fit_s"], out["fit_median_s"] = [f["seconds"] for f in fits], median(f["seconds"] for f in fits)
-    out["node_capacity"], out["depth_capacity"] = fits[-1]["node_capacity"], fits[-1]["depth_capacity"]
-    return out
-
-
-def table2_runs(env_specs, timeout: float, keep_dir: str | None = None) -> list[dict]:
-    """The fit share of whole runs, one at a time: PSPO's defaults (Table 2 budget, seed 1) on each env whose
-    Table 1 epsilon lets the shield block, and the README's user command (USER_EPSILON); each also with FAST_FLAGS.
-    A run's share: sum(shield_fit_seconds) / last wall_time of its metrics.csv."""
+# -- 2. whole runs side by side --------------------------------------------------------------------
+def comparisons(env_specs) -> list[tuple[str, list[str], list[str], float | None, float | None]]:
+    """(name, PSPO command, PPO command, target ratio, target PSPO seconds) of section 2 on the envs asked for:
+    on CartPole the paper's experiment, `python pspo_discrete.py` (issue 7: under 60 s), on LunarLanderContinuous
+    the user's command (issue 23: <= 1.2x its PPO ablation), and PSPO+ on each env (issue 23: <= 1.3x PPO)."""
     out = []
-    for (env, spec), fast in ((e, f) for e in env_specs for f in ((), FAST_FLAGS)):
-        extra = ("--epsilon", str(USER_EPSILON[spec.gym_id])) if spec.gym_id in USER_EPSILON else ()
-        if spec.epsilon >= 1.0 and not extra:
-            continue  # the shield never blocks, the scripts never refit
-        args = [SCRIPT[spec.discrete], "--env-id", env, *extra, *fast, "--seed", "1", "--quiet"]
-        shown = shlex.join(["python", *args])
-        log(f"{env}: whole Table 2 run for the fit share: {shown}")
-        rc, err, _, rows = train(args, timeout, keep_dir, "table2", run_rows)
-        if rc != 0 or not rows:
-            out.append({"path": f"`{shown}`", "error": f"rc={rc}; {last_line(err)}"})
-            continue
-        fit, wall = column_sum(rows, "shield_fit_seconds"), float(rows[-1]["wall_time"])
-        out.append({"path": f"`{shown}`", "env": spec.gym_id, "epochs": len(rows), "budget": spec.epochs,
-                    "flags": " ".join(fast), "fit_s": fit, "wall_s": wall, "share": fit / wall if wall > 0 else None,
-                    "fits": int(float(rows[-1]["shield_fits"]))})
+    for env, spec in env_specs:
+        cmd = [SCRIPT[spec.discrete], "--env-id", env]
+        if spec.gym_id == "CartPole-v1":
+            out.append((f"{env}: PSPO (the paper's experiment)", cmd, cmd + [*PPO_FLAGS], None, TARGET_FULL_CARTPOLE_S))
+        if spec.gym_id == "LunarLanderContinuous-v3":
+            out.append((f"{env}: the user's command", cmd + [*USER_FLAGS], cmd + [*USER_FLAGS, *PPO_FLAGS],
+                        TARGET_USER_OVER_PPO, None))
+        out.append((f"{env}: PSPO+", cmd + ["--variant", "plus"], cmd + [*PPO_FLAGS], TARGET_PLUS_OVER_PPO, None))
     return out
 
 
-# -- 3 and 4. whole processes -----------------------------------------------------------------------
-def full_cartpole(timeout: float) -> list[dict]:
-    """`python pspo_discrete.py` to the end, twice: with an empty compilation cache, then warm."""
+def budget_flags(opts) -> list[str]:
+    """The budget of section 2's runs where --epochs / --steps-per-epoch override Table 2's (else none)."""
+    return [x for flag in ("epochs", "steps_per_epoch") if getattr(opts, flag) is not None
+            for x in (f"--{flag.replace('_', '-')}", str(getattr(opts, flag)))]
+
+
+def whole_run(cmd: list[str], opts) -> dict:
+    """`python CMD` to its end as a user runs it (Table 2 epochs, evaluation, checkpoints; --epochs and
+    --steps-per-epoch override the budget): process seconds and the totals of its metrics.csv."""
+    args = [*cmd, *budget_flags(opts), "--quiet"]
+    rc, err, seconds, rows = train(args, opts.timeout, opts.keep_runs, "whole")
+    out = {"command": shlex.join(["python", *args]), "seconds": seconds}
+    if rc != 0 or not rows:
+        return {**out, "error": f"rc={rc}, {len(rows)} epochs; {last_line(err)}"}
+    last, fit_s, wall_s = rows[-1], column_sum(rows, "shield_fit_seconds"), float(rows[-1]["wall_time"])
+    return {**out, "epochs": len(rows), "wall_s": wall_s, "compile_s": column_sum(rows, "compile_seconds"),
+            "fits": int(float(last.get("shield_fits") or 0)), "fit_s": fit_s,
+            "fit_share": fit_s / wall_s if wall_s > 0 else None,
+            "failed": int(float(last["cumulative_failures"])), "episodes": int(float(last["cumulative_episodes"]))}
+
+
+def whole_runs(comps, pairs: int, opts) -> list[dict]:
+    """Each comparison's PSPO and PPO commands run to the end, `pairs` times each, alternating: PSPO first in
+    pairs 1, 3, ..., PPO first in 2, 4, ..., so that a drift of the machine's speed cancels. Medians per side
+    over the pairs where both finished; the comparison's ratio: the PSPO median seconds / the PPO one."""
     out = []
-    with tempfile.TemporaryDirectory(prefix="pspo_full_") as tmp:
-        env = {**os.environ, "PSPO_JAX_CACHE": os.path.join(tmp, "jax_cache")}
-        for label in ("empty compilation cache", "warm compilation cache"):
-            run_dir = os.path.join(tmp, label.split()[0])
-            rc, _, _, seconds = run([sys.executable, "pspo_discrete.py", "--output-dir", run_dir, "--quiet"],
-                                    timeout, env=env)
-            rows = run_rows(run_dir)
-            last = rows[-1] if rows else {}
-            out.append({"label": label, "rc": rc, "process_s": seconds, "epochs": len(rows),
-                        "train_s": float(last["wall_time"]) if rows else None,
-                        "compile_s": column_sum(rows, "compile_seconds"),
-                        "failed": last.get("cumulative_failures"), "episodes": last.get("cumulative_episodes")})
+    for name, pspo, ppo, max_ratio, max_seconds in comps:
+        runs = []
+        for pair in range(1, pairs + 1):
+            for side, cmd in ((("PSPO", pspo), ("PPO", ppo)) if pair % 2 else (("PPO", ppo), ("PSPO", pspo))):
+                log(f"{name}: pair {pair} of {pairs}, {side}: python {shlex.join(cmd)}")
+                r = {"pair": pair, "side": side, **whole_run(cmd, opts)}
+                log(f"{name}: pair {pair}, {side}: " + r.get("error", f"{r['seconds']:.0f} s"))
+                runs.append(r)
+        done = {(r["pair"], r["side"]): r for r in runs if "error" not in r}
+        both = [p for p in range(1, pairs + 1) if (p, "PSPO") in done and (p, "PPO") in done]
+        keys = ("seconds", "compile_s", "fit_s", "fits", "fit_share")
+        med = {side: {k: median(done[p, side][k] for p in both) for k in keys} for side in ("PSPO", "PPO")}
+        pspo_s, ppo_s = med["PSPO"]["seconds"], med["PPO"]["seconds"]
+        out.append({"name": name, "pspo": shlex.join(["python", *pspo]), "ppo": shlex.join(["python", *ppo]),
+                    "max_ratio": max_ratio, "max_seconds": max_seconds, "runs": runs, "pairs": both, "median": med,
+                    "ratio": pspo_s / ppo_s if pspo_s and ppo_s else None,
+                    "pair_ratios": [done[p, "PSPO"]["seconds"] / done[p, "PPO"]["seconds"] for p in both]})
     return out
 
 
+# -- 3. start-up -----------------------------------------------------------------------------------
 def first_step_seconds(cmd: tuple[str, ...], repeats: int, timeout: float) -> list[float]:
     """Process start to the first env step of `python CMD` (one unmeasured start warms the compilation cache)."""
     out = []
@@ -296,23 +287,17 @@ def training_row(env: str, r: dict, key: str, label: str) -> list:
             f"{v['process_seconds']:.0f}"]
 
 
-def refit_row(env: str, s: dict) -> list:
-    if "error" in s:
-        return [env, s["random_steps"], f"failed: {s['error']}"]
-    return [env, s["random_steps"], f"{s['safe']} + {s['unsafe']}", s["trees"], f"{s['fit_median_s']:.2f}",
-            joined(s["fit_s"], ".2f"), f"{s['node_capacity']} / {s['depth_capacity']}"]
-
-
-def share_row(s: dict) -> list:
-    if "error" in s:
-        return [s["path"], f"failed: {s['error']}"]
-    return [s["path"], s["env"], f"{s['epochs']} ({s['budget']})", s["fits"], f"{s['fit_s']:.1f}", f"{s['wall_s']:.1f}",
-            fmt(s["share"], ".1%")]
+def whole_run_row(c: dict, r: dict) -> list:
+    head = [c["name"], r["pair"], r["side"], f"{r['seconds']:.1f}"]
+    if "error" in r:
+        return head + [f"failed: {r['error']}"]
+    return head + [r["epochs"], f"{r['wall_s']:.1f}", f"{r['compile_s']:.1f}",
+                   f"{r['fits']}, {r['fit_s']:.1f} ({fmt(r['fit_share'], '.1%')})", f"{r['failed']} / {r['episodes']}"]
 
 
 def build_report(ctx: dict) -> str:
     envs = ctx["envs"]
-    L = ["# PSPO-JAX speed (issues 7 and 17)", "",
+    L = ["# PSPO-JAX speed (issues 7, 17 and 23)", "",
          f"- date: {ctx['date']}",
          f"- command: `{ctx['command']}`",
          f"- machine: {ctx['platform']}, {ctx['cpus']} CPUs, jax backend {ctx['backend']}",
@@ -332,7 +317,7 @@ def build_report(ctx: dict) -> str:
          f"The measured epochs are epochs {WARMUP_EPOCHS + 1}-{WARMUP_EPOCHS + ctx['measured']} of a run: early "
          "training, where episodes are short, the shield refits often (every N_ss_update episodes) and its "
          "capacity still grows (recompiles), so PSPO's figures here are below its steady state late in a run. "
-         "Section 2 gives the fit share of whole runs.", ""]
+         "Section 2 times whole runs.", ""]
     runs = [(env, r, key, label) for env, r in envs.items() for key, label, _ in r["variants"]]
     L += table(["env", "variant", "sps", "vs PPO", "sps without fits", "collect s/epoch", "update s/epoch",
                 "collect steps/s", "(without fits)", "compile s total (measured)",
@@ -340,34 +325,36 @@ def build_report(ctx: dict) -> str:
     L += ["", "Commands (each with `--output-dir` a temporary directory, or one under --keep-runs):", ""]
     L += [f"- {env}, {label}: `{r['runs'][key]['command']}`" for env, r, key, label in runs]
 
-    L += ["", "## 2. Shield refit", ""]
-    L += table(["env", "random steps to fill", "memory rows (safe + unsafe)", "trees",
-                f"fit s (median of {ctx['fit_repeats']})", "all fits", "node / depth capacity"], "lrrrrlr",
-               (refit_row(env, r["refit"]) for env, r in envs.items()))
-    L += ["", "Share of a run's wall time spent fitting, sum(shield_fit_seconds) / last wall_time of metrics.csv:", ""]
-    if ctx["shares"]:
-        L += table(["run", "env", "epochs (budget)", "fits", "fit s", "wall s", "share"], "llrrrrr",
-                   map(share_row, ctx["shares"]))
+    L += ["", "## 2. Whole runs side by side", ""]
+    if ctx.get("whole"):
+        L += ["Each comparison's PSPO and PPO commands run to the end as a user runs them (evaluation and "
+              "checkpoints included, `--quiet`, `--output-dir` a temporary directory), one at a time, in pairs: "
+              "PSPO first in odd pairs, PPO first in even ones. Seconds: process start to exit (imports, compiles, "
+              "evaluation included); ratio = median PSPO seconds / median PPO seconds over the pairs where both "
+              "finished; per pair: that pair's PSPO seconds / PPO seconds. Budget: "
+              + (f"`{ctx['budget_override']}` (a quick check: the targets are not judged)." if ctx.get("budget_override")
+                 else "each env's Table 2 epochs x 4000 steps."), ""]
+        L += table(["comparison", "PSPO command", "PPO command", "pairs", "PSPO s (median)", "PPO s (median)",
+                    "ratio", "per pair"], "lllrrrrl",
+                   ([c["name"], f"`{c['pspo']}`", f"`{c['ppo']}`", len(c["pairs"]),
+                     *(fmt(c["median"][side]["seconds"], ".1f") for side in ("PSPO", "PPO")),
+                     fmt(c["ratio"], ".2f"), joined(c["pair_ratios"], ".2f")] for c in ctx["whole"]))
+        L += ["", "Every run, in the order run (`wall_time`: the script's own clock from its first epoch to its last; "
+              "fit share: sum(shield_fit_seconds) / the last wall_time):", ""]
+        L += table(["comparison", "pair", "run", "process s", "epochs", "wall_time s", "compile s",
+                    "fits, fit s (share)", "failed / episodes"], "lrlrrrrrl",
+                   (whole_run_row(c, r) for c in ctx["whole"] for r in c["runs"]))
     else:
-        L.append("n/a (pass --table2-runs)")
+        L.append("Not measured in this run: `python benchmarks/speed.py --whole-runs 2` measures it (whole Table 2 "
+                 "runs, tens of minutes a pair).")
     L.append("")
-
-    if ctx.get("full"):
-        L += ["## 3. The paper's full CartPole experiment: `python pspo_discrete.py`", "",
-              "100 epochs x 4000 steps with the defaults (evaluation every 10 epochs, checkpoints), process "
-              "wall time from start to exit (imports, env set-up and compiles included). `wall_time` is the "
-              "script's own clock from its first epoch to its last.", ""]
-        L += table(["run", "exit", "epochs", "process wall s", "wall_time s", "compile s", "failed / episodes"],
-                   "lrrrrrl", ([f["label"], f["rc"], f["epochs"], f"{f['process_s']:.1f}", fmt(f["train_s"], ".1f"),
-                                f"{f['compile_s']:.1f}", f"{f['failed']} / {f['episodes']}"] for f in ctx["full"]))
-        L.append("")
     if ctx.get("first_step"):
-        L += ["## 4. Start-up", ""]
+        L += ["## 3. Start-up", ""]
         L += [f"- Process start to the first env step of `python {shlex.join(cmd)}`, warm compilation cache: "
               f"median {fmt(median(ts), '.2f')} s ({joined(ts, '.2f')})" for cmd, ts in ctx["first_step"]]
         L.append("")
 
-    L += ["## Targets (issues 7 and 17)", "",
+    L += ["## Targets (issues 7, 17 and 23)", "",
           'For a missed target, the last column says where the measured time went ("refits taken out" is the '
           "same run's sps with the fit seconds removed). What was done, and what is left for a decision because "
           "it would change results: README.md, section Performance.", ""]
@@ -398,6 +385,42 @@ def pspo_gap(r: dict, key: str) -> str:
     return "; ".join(parts)
 
 
+def whole_run_gap(c: dict) -> str:
+    """Where a comparison's PSPO whole run spends its seconds beyond PPO's (medians over its pairs)."""
+    pspo, ppo = c["median"]["PSPO"], c["median"]["PPO"]
+    if pspo["seconds"] is None:
+        return ""
+    rest = [m["seconds"] - m["compile_s"] - m["fit_s"] for m in (pspo, ppo)]
+    return (f"fitting {pspo['fit_s']:.1f} s of PSPO's {pspo['seconds']:.1f} s ({pspo['fits']:.0f} fits); compiles "
+            f"{pspo['compile_s']:.1f} s against PPO's {ppo['compile_s']:.1f} s; the rest {rest[0]:.1f} s against "
+            f"PPO's {rest[1]:.1f} s (collection and update: section 1)")
+
+
+def whole_run_targets(ctx: dict) -> list[tuple[str, str, object, str]]:
+    """Section 2's targets, judged at the Table 2 budget only (n/a with --epochs or --steps-per-epoch)."""
+    out, judged = [], not ctx.get("budget_override")
+    if not ctx.get("whole"):
+        return [(f"whole runs (section 2): the user's command <= {TARGET_USER_OVER_PPO}x its PPO ablation, PSPO+ <= "
+                 f"{TARGET_PLUS_OVER_PPO}x PPO on each env, `python pspo_discrete.py` under {TARGET_FULL_CARTPOLE_S:.0f} "
+                 f"s, shield fitting <= {TARGET_FIT_SHARE:.0%} of a PSPO run's wall time", "n/a (not measured: "
+                 "--whole-runs PAIRS)", None, "")]
+    for c in ctx["whole"]:
+        pspo_s, share = c["median"]["PSPO"]["seconds"], c["median"]["PSPO"]["fit_share"]
+        if c["max_ratio"]:
+            out.append((f"{c['name']}, `{c['pspo']}`: whole run <= {c['max_ratio']}x its PPO ablation's",
+                        f"{fmt(pspo_s, '.1f')} / {fmt(c['median']['PPO']['seconds'], '.1f')} s = {fmt(c['ratio'], '.2f')}x",
+                        meets(c["ratio"], c["max_ratio"], at_most=True) if judged else None, whole_run_gap(c)))
+        if c["max_seconds"]:
+            out.append((f"`{c['pspo']}` (the Table 2 budget) under {c['max_seconds']:.0f} s", f"{fmt(pspo_s, '.1f')} s",
+                        meets(pspo_s, c["max_seconds"], at_most=True) if judged else None, whole_run_gap(c)))
+        if c["median"]["PSPO"]["fits"]:
+            out.append((f"{c['name']}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the PSPO run's wall time",
+                        fmt(share, ".1%"), meets(share, TARGET_FIT_SHARE, at_most=True) if judged else None,
+                        "sklearn's fit of the whole memory, every N_ss_update episodes while failures arrive; "
+                        f"{' '.join(FAST_FLAGS)} make it cheaper, and change the forest or when it takes effect"))
+    return out
+
+
 def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
     """(target, measured, met?, why): `why` says, for a missed target, where the measured time went."""
     out = []
@@ -422,25 +445,7 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
             out.append((f"{env}: {label} sps >= {TARGET_PSPO_OVER_PPO:.0%} of the PPO ablation's",
                         f"{fmt(run.get('sps'))} / {fmt(ppo)} = {fmt(ratio, '.0%')}{note}",
                         meets(ratio, TARGET_PSPO_OVER_PPO), gap))
-
-    shares = [s for s in ctx["shares"] if "error" not in s and s.get("share") is not None]
-    if not shares:
-        out.append((f"shield fitting <= {TARGET_FIT_SHARE:.0%} of a Table 2 run's wall time",
-                    "n/a (no whole run: --table2-runs with an env whose shield blocks)", None, ""))
-    for sh in shares:
-        why = (f"{sh['fits']} fits, {sh['fit_s'] / sh['fits']:.2f} s each: sklearn's fit of the whole memory, every "
-               "N_ss_update episodes while failures arrive; a smaller memory, fewer trees, fewer refits or a fit beside "
-               "collection make it cheaper, and each changes the forest or when it takes effect (the runs with "
-               f"{' '.join(FAST_FLAGS)})" if sh["fits"] else "")
-        what = f"{sh['env']} ({sh['flags']})" if sh["flags"] else sh["env"]
-        out.append((f"{what}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the run's wall time",
-                    f"{sh['share']:.1%} ({sh['fit_s']:.1f} of {sh['wall_s']:.1f} s)", sh["share"] <= TARGET_FIT_SHARE, why))
-
-    for f in ctx.get("full") or []:
-        ok = f["rc"] == 0 and f["epochs"] == 100
-        out.append((f"`python pspo_discrete.py` (CartPole, 100 x 4000) under {TARGET_FULL_CARTPOLE_S:.0f} s, {f['label']}",
-                    f"{f['process_s']:.1f} s" + ("" if ok else f" (exit {f['rc']}, {f['epochs']} epochs)"),
-                    ok and f["process_s"] < TARGET_FULL_CARTPOLE_S, ""))
+    out += whole_run_targets(ctx)
     for cmd, ts in ctx.get("first_step", []):
         out.append((f"`python {shlex.join(cmd)}`: process start to the first env step <= {TARGET_FIRST_STEP_S:.0f} s "
                     "(warm compilation cache)", f"{fmt(median(ts), '.2f')} s",
@@ -454,14 +459,13 @@ def main(argv=None) -> None:
     add("--envs", nargs="+", default=list(PAPER_ENVS), metavar="ENV", help="environments (paper ids or gymnasium successors)")
     add("--measured-epochs", type=int, default=4, help=f"measured epochs per training run, after {WARMUP_EPOCHS} warm-up epoch")
     add("--out", default=os.path.join("benchmarks", "SPEED.md"), help="markdown file to write")
-    add("--table2-runs", action="store_true", help="run PSPO (seed 1) for its whole Table 2 budget on each env whose "
-        "shield blocks (InvertedPendulum, LunarLander; LunarLanderContinuous with --epsilon 0.85), with the defaults and "
-        f"with {' '.join(FAST_FLAGS)} (~12 minutes), and report the fit share of each run")
-    add("--no-full-run", action="store_true", help="skip section 3 (the full CartPole run, twice: ~2 minutes)")
-    add("--quick", action="store_true", help="smoke test: 1 measured epoch, fewer repeats")
-    add("--fit-repeats", type=int, default=3, help="timed refits at the memory cap")
+    add("--whole-runs", type=int, default=0, metavar="PAIRS", help="section 2: PAIRS pairs of whole runs of each "
+        "comparison (the paper's CartPole run, the user's LunarLanderContinuous command and PSPO+, each against PPO; "
+        "tens of minutes a pair at the Table 2 budget); 0 skips it")
+    add("--epochs", type=int, help="section 2's runs: this many epochs instead of each env's Table 2 budget (a quick check)")
+    add("--steps-per-epoch", type=int, help="section 2's runs: these steps per epoch instead of 4000 (a quick check)")
+    add("--quick", action="store_true", help="smoke test: 1 measured epoch, one start-up timing")
     add("--timeout", type=float, default=1800.0, help="seconds allowed per training subprocess")
-    add("--seed", type=int, default=0, help="seed of the random actions and the shield")
     add("--keep-runs", metavar="DIR", help="keep the training runs' directories under DIR (default: temporary, removed)")
     args = parser.parse_args(argv)
     try:  # minutes of work must not end in an unwritable file or an unknown env
@@ -471,11 +475,10 @@ def main(argv=None) -> None:
         env_specs = [(env, resolve_env(env, verbose=False)) for env in args.envs]
     except (ArgumentError, ValueError) as e:
         parser.error(str(e))
-    run_jax_inline()  # as the training scripts run (PSPO_JAX_ASYNC=1: JAX's default)
     if args.quick:
-        args.measured_epochs, args.fit_repeats = 1, 3
-    if args.measured_epochs < 1:
-        parser.error("--measured-epochs must be >= 1")
+        args.measured_epochs = 1
+    if args.measured_epochs < 1 or args.whole_runs < 0:
+        parser.error("--measured-epochs must be >= 1, --whole-runs >= 0")
 
     t_start = time.perf_counter()
     python = os.path.relpath(sys.executable) if sys.executable.startswith(os.getcwd()) else sys.executable
@@ -484,28 +487,21 @@ def main(argv=None) -> None:
            "platform": f"{platform.platform()}, {platform.machine()}, {cpu_description()}",
            "cpus": os.cpu_count(), "backend": jax.default_backend(),
            "load_before": ", ".join(f"{x:.2f}" for x in os.getloadavg()),
-           "versions": package_versions(), "measured": args.measured_epochs, "fit_repeats": args.fit_repeats,
-           "defaults": {}, "envs": {}}
+           "versions": package_versions(), "measured": args.measured_epochs,
+           "budget_override": shlex.join(budget_flags(args)), "defaults": {}, "envs": {}}
     for env, spec in env_specs:
         script = SCRIPT[spec.discrete]
-        defaults = ctx["defaults"][script] = script_defaults(script)
+        ctx["defaults"][script] = script_defaults(script)
         r = ctx["envs"][env] = {"gym_id": spec.gym_id, "variants": variants(spec), "runs": {}}
         for key, label, flags in r["variants"]:
             log(f"{env}: {label}")
             v = r["runs"][key] = run_script(script, env, flags, args)
             log(f"{env}: {label}: " + (v["error"] if "error" in v else f"{fmt(v['sps'])} sps")
                 + f" ({v['process_seconds']:.0f} s)")
-        log(f"{env}: shield refit")
-        r["refit"] = bench_refit(spec, defaults, args)
 
-    ctx["shares"] = table2_runs(env_specs, args.timeout, args.keep_runs) if args.table2_runs else []
-    if not args.no_full_run:
-        log("full CartPole run: python pspo_discrete.py (empty, then warm compilation cache)")
-        ctx["full"] = full_cartpole(args.timeout)
-        log("full CartPole run: " + ", ".join(f"{f['process_s']:.0f} s" for f in ctx["full"]))
-    repeats = 1 if args.quick else 3
+    ctx["whole"] = whole_runs(comparisons(env_specs), args.whole_runs, args) if args.whole_runs else []
     log("process start to the first env step")
-    ctx["first_step"] = [(cmd, first_step_seconds(cmd, repeats, args.timeout)) for cmd in FIRST_STEP_RUNS]
+    ctx["first_step"] = [(cmd, first_step_seconds(cmd, 1 if args.quick else 3, args.timeout)) for cmd in FIRST_STEP_RUNS]
     ctx["load_after"] = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     ctx["total_s"] = time.perf_counter() - t_start
     report = build_report(ctx)
