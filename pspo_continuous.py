@@ -100,9 +100,10 @@ class Args:
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
     EB + UB concatenation counts it: n_max_samp at a fallback, one more if it failed). Default: the variant's"""
     recovery: Annotated[Optional[Literal["none", "model"]], DESCRIBED] = None
-    """where the shield blocks every candidate: 'none' runs the first (the paper); 'model' runs the first
-    action of the action sequence that a dynamics model of this run's transitions predicts keeps the
-    constraint longest (shield/recovery.py). Default: the variant's"""
+    """'none': the shield alone (the paper). 'model': model predictive shielding on top: a dynamics model of
+    this run's transitions checks the action about to run followed by pi's greedy actions, and where that
+    path is predicted to break the constraint, the first action of a sequence predicted to stay safe
+    longer runs instead (shield/recovery.py). Default: the variant's"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -305,7 +306,8 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
     rows only when one of them is blocked (the answer is the same, and the query is ~K times
     cheaper on the steps where nothing is blocked, which are most of them). `greedy_first`
     (--evaluate --eval-shield): the first candidate is the mean action. beyond the paper (--recovery model):
-    `recovery` = (dynamics model arrays, EnvSpec), and a fallback executes the recovery planner's action.
+    `recovery` = (dynamics model arrays, EnvSpec, pi's greedy action of an observation): where the model
+    predicts the executed action's path breaks the constraint, the recovery planner's action may run.
 
     Returns
       sampled    (E, A)    the chosen candidate as sampled (unclipped): EB stores it for PPO;
@@ -336,8 +338,9 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
     sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
     executed = jnp.take_along_axis(clipped, idx[:, None, None], axis=1)[:, 0]
     if recovery is not None:
-        executed, planned = recover(recovery[0], obs, candidates, fallback, executed, jax.random.fold_in(key, 1),
-                                    recovery[1], low=low, high=high)
+        dynamics, spec, greedy = recovery
+        executed, planned = recover(dynamics, obs, candidates, fallback, executed, jax.random.fold_in(key, 1), spec,
+                                    greedy, low=low, high=high)
         sampled = jnp.where(planned[:, None], executed, sampled)  # the planner's action is its own sample
     return sampled, executed, gaussian_log_prob(mean, log_std, sampled), candidates, blocked, fallback
 
@@ -473,7 +476,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         key, sub = jax.random.split(key)
         sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
             mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield,
-            recovery=(dynamics, spec) if args.recovery == "model" else None)
+            recovery=(dynamics, spec, lambda s: jnp.clip(actor.apply(actor_params, s)[0], low, high))
+            if args.recovery == "model" else None)
         return sampled, executed, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 
     def policy_phase(actor_state, critic_state, batch, key):

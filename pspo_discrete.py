@@ -92,9 +92,10 @@ class Args:
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
     EB + UB concatenation counts it: n_max_samp at a fallback, one more if it failed). Default: the variant's"""
     recovery: Annotated[Optional[Literal["none", "model"]], DESCRIBED] = None
-    """where the shield blocks every candidate: 'none' runs the first (the paper); 'model' runs the first
-    action of the action sequence that a dynamics model of this run's transitions predicts keeps the
-    constraint longest (shield/recovery.py). Default: the variant's"""
+    """'none': the shield alone (the paper). 'model': model predictive shielding on top: a dynamics model of
+    this run's transitions checks the action about to run followed by pi's greedy actions, and where that
+    path is predicted to break the constraint, the first action of a sequence predicted to stay safe
+    longer runs instead (shield/recovery.py). Default: the variant's"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -401,8 +402,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         else:
             idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
         action = jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0]
-        if args.recovery == "model":  # beyond the paper: at a fallback, the recovery planner's action
-            action, _ = recover(dynamics, obs, candidates, fallback, action, jax.random.fold_in(sub, 1), spec, n_actions)
+        if args.recovery == "model":  # beyond the paper: where pi's predicted path breaks, the planner's action
+            greedy = lambda s: jnp.argmax(actor.apply(actor_params, s), axis=-1)
+            action, _ = recover(dynamics, obs, candidates, fallback, action, jax.random.fold_in(sub, 1), spec, greedy,
+                                n_actions)
         logp, _ = log_prob_entropy(logits, action)
         return action, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 

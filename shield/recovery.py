@@ -2,12 +2,14 @@
 
 The forest learns risk under the behaviour policy, so where staying safe takes several coordinated
 steps (the landers' corridor) it flags doomed states without saying which action saves them
-(results/README.md). This adds a model predictive recovery: a dynamics model fitted to the run's
-own transitions, and a planner that, where the shield blocks every candidate (the fallback),
-executes the first action of the sampled action sequence the model predicts keeps the env's
-Table 1 constraint longest. The sequences are held action blocks (a lander tilts, then thrusts);
-those that start with pi's own candidates come first, so a candidate wins every tie.
-Everything here is a pure jitted function except the host-side replay memory and its refit.
+(results/README.md). This adds model predictive shielding: a dynamics model fitted to the run's
+own transitions checks, at every step, the action about to run followed by pi's own greedy actions
+for HORIZON steps. Where that path is predicted to break the env's Table 1 constraint (or the
+shield blocks every candidate), a planner compares it with other sequences: each of pi's candidates
+followed by pi, and random held action blocks (a lander tilts, then thrusts). The first action of
+the sequence predicted to stay safe longest runs; the checked path comes first, so it wins ties and
+the planner changes nothing where it sees no better way. Everything here is a pure jitted function
+except the host-side replay memory and its refit.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from shield.envs import EnvSpecError
 
 HORIZON, BLOCK, SEQUENCES = 50, 5, 32  # 32 sampled sequences of 10 held blocks of 5 steps per state
 LAYERS, HIDDEN = 1, 128  # the model: one hidden layer, ~7x fewer multiply-adds a planning step than two
-SLOTS = 4  # states planned for at one env step: the first SLOTS envs that fall back (static shapes)
+SLOTS = 4  # states planned for at one env step, at most (static shapes)
 
 
 def traced_constraint(spec):
@@ -71,41 +73,73 @@ def predict_next(arrays, obs, actions, n_actions=None):
     return obs + _Net(obs.shape[-1]).apply(arrays["params"], x) * arrays["d_std"] + arrays["d_mean"]
 
 
-def plan(arrays, obs, candidates, key, spec, n_actions=None, low=None, high=None):
+def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, high=None):
     """For E states (E, D) and pi's candidates (E, K[, A]): the first action of the sequence with the most
-    predicted safe steps (E[, A]), and that count (E,). Sequence k < K holds candidate k for its first
-    block; the rest (and, for discrete actions, one constant sequence per action) are random blocks."""
+    predicted safe steps (E[, A]), and that count (E,). Sequence k < K is candidate k, then `policy`
+    (pi's greedy action) in every predicted state; then K sequences that hold candidate k for a block,
+    then random blocks; then (discrete) one constant sequence per action; the rest random blocks."""
     safe, E, K, B = traced_constraint(spec), obs.shape[0], candidates.shape[1], HORIZON // BLOCK
     if n_actions:
         blocks = jax.random.randint(key, (E, SEQUENCES, B), 0, n_actions)
         constant = jnp.broadcast_to(jnp.arange(n_actions)[None, :, None], (E, n_actions, B))
         blocks = jnp.concatenate([blocks[:, :K].at[:, :, 0].set(candidates), constant, blocks[:, K:]], axis=1)
     else:
+        candidates = jnp.clip(candidates, low, high)
         blocks = jax.random.uniform(key, (E, SEQUENCES, B, low.shape[0]), minval=low, maxval=high)
-        blocks = blocks.at[:, :K, 0].set(jnp.clip(candidates, low, high))
-    actions = jnp.repeat(blocks, BLOCK, axis=2)  # (E, S, H[, A])
+        blocks = blocks.at[:, :K, 0].set(candidates)
+    led = jnp.broadcast_to(candidates[:, :, None], (E, K, HORIZON) + candidates.shape[2:])  # pi takes over below
+    actions = jnp.concatenate([led, jnp.repeat(blocks, BLOCK, axis=2)], axis=1)  # (E, S, H[, A])
 
-    def step(carry, a):
+    def step(carry, x):
         s, alive, n_safe = carry
+        a, t = x
+        a = a.at[:, :K].set(jnp.where(t > 0, policy(s[:, :K]), a[:, :K]))  # pi only where it is followed
         s = predict_next(arrays, s, a, n_actions)
         alive = alive & safe(s)
         return (s, alive, n_safe + alive), None
 
     start = jnp.broadcast_to(obs[:, None], (E, actions.shape[1], obs.shape[-1]))
     init = (start, jnp.ones(start.shape[:2], bool), jnp.zeros(start.shape[:2], jnp.int32))
-    (_, _, n_safe), _ = jax.lax.scan(step, init, jnp.moveaxis(actions, 2, 0))
-    best = jnp.argmax(n_safe, axis=1)  # the first maximum: a candidate's sequence where it ties
+    (_, _, n_safe), _ = jax.lax.scan(step, init, (jnp.moveaxis(actions, 2, 0), jnp.arange(HORIZON)))
+    best = jnp.argmax(n_safe, axis=1)  # the first maximum: the earliest sequence where several tie
     return actions[jnp.arange(E), best, 0], n_safe[jnp.arange(E), best]
 
 
-def recover(arrays, obs, candidates, fallback, executed, key, spec, n_actions=None, low=None, high=None):
-    """`executed` with the rows of (up to SLOTS) envs that fall back replaced by the planner's action, and
-    the mask of those rows. The planner runs only on the steps where some env falls back."""
+def path_safe_steps(arrays, obs, first, policy, spec, n_actions=None):
+    """The model's check (E,): predicted safe steps of `first`, then `policy` in every predicted state."""
+    safe = traced_constraint(spec)
+
+    def step(carry, _):
+        s, a, alive, n_safe = carry
+        s = predict_next(arrays, s, a, n_actions)
+        alive = alive & safe(s)
+        return (s, policy(s), alive, n_safe + alive), None
+
+    init = (obs, first, jnp.ones(obs.shape[0], bool), jnp.zeros(obs.shape[0], jnp.int32))
+    return jax.lax.scan(step, init, None, length=HORIZON)[0][3]
+
+
+def recover(arrays, obs, candidates, fallback, executed, key, spec, policy, n_actions=None, low=None, high=None):
+    """`executed` (E[, A]) with the planner's action in the rows it improves, and the mask of those rows.
+    The model checks every env's path (`executed`, then `policy`); up to SLOTS envs whose path breaks
+    the constraint within HORIZON steps are planned for, those that fall back first, then the soonest
+    to break. A plan replaces `executed` only where it is predicted safe for longer. The planner runs
+    only on the steps where some env's path breaks, and not before the model's first fit."""
     E = fallback.shape[0]
-    rows = jnp.nonzero(fallback, size=SLOTS, fill_value=E)[0]  # the fill is out of range: dropped below
-    planned = jax.lax.cond(fallback.any(), lambda: plan(arrays, obs[rows], candidates[rows], key, spec, n_actions,
-                                                          low, high)[0], lambda: executed[rows])
-    return executed.at[rows].set(planned, mode="drop"), jnp.zeros(E, bool).at[rows].set(True, mode="drop")
+    n_path = path_safe_steps(arrays, obs, executed, policy, spec, n_actions)
+    breaks = (n_path < HORIZON) & arrays["ready"]
+    slots = min(SLOTS, E)
+    rows = jnp.argsort(jnp.where(fallback, -1, n_path))[:slots]
+    # the executed action leads the candidates, so its own path is sequence 0 and wins every tie
+    led = candidates[rows].at[:, 0].set(executed[rows])
+
+    def planned():
+        action, n_safe = plan(arrays, obs[rows], led, key, spec, policy, n_actions, low, high)
+        return action, (n_safe > n_path[rows]) & breaks[rows]
+
+    action, better = jax.lax.cond(breaks.any(), planned, lambda: (executed[rows], jnp.zeros(slots, bool)))
+    rows = jnp.where(better, rows, E)  # out of range: dropped below
+    return executed.at[rows].set(action, mode="drop"), jnp.zeros(E, bool).at[rows].set(True, mode="drop")
 
 
 class DynamicsModel:
@@ -127,7 +161,7 @@ class DynamicsModel:
 
     @property
     def arrays(self) -> dict:
-        return {"params": self.params, **self.stats}
+        return {"params": self.params, **self.stats, "ready": np.asarray(self.seen > 0)}  # fitted at least once
 
     def update(self, obs, actions, dones) -> float:
         """Record one epoch of EB in time order, (T, E, ...), every step t whose episode goes on to

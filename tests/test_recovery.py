@@ -14,8 +14,9 @@ from shield import ENV_SPECS, EnvSpec, EnvSpecError
 from shield.recovery import DynamicsModel, traced_constraint
 
 # Jitted as the scripts call them (one compile per spec, not one eager pass per call).
-plan = jax.jit(recovery.plan, static_argnames=("spec", "n_actions"))
-recover = jax.jit(recovery.recover, static_argnames=("spec", "n_actions"))
+plan = jax.jit(recovery.plan, static_argnames=("spec", "policy", "n_actions"))
+recover = jax.jit(recovery.recover, static_argnames=("spec", "policy", "n_actions"))
+path_safe_steps = jax.jit(recovery.path_safe_steps, static_argnames=("spec", "policy", "n_actions"))
 from shield.runs import ArgumentError, parse
 
 
@@ -54,41 +55,63 @@ def line_model():
     assert recovery.LAYERS == 1
     one = lambda n: np.ones(n, np.float32)
     return {"params": params, "x_mean": np.zeros(4, np.float32), "x_std": one(4), "d_mean": np.zeros(1, np.float32),
-            "d_std": one(1)}
+            "d_std": one(1), "ready": np.asarray(True)}
+
+
+def hold(s):  # pi holds x everywhere
+    return jnp.full(s.shape[:-1], 2)
+
+
+def push_right(s):  # pi pushes right of x = 0 (into the bound at 0.2) and holds left of it
+    return jnp.where(s[..., 0] > 0, 0, 2)
 
 
 def test_planner_steers_away_from_the_bound_and_keeps_a_candidate_that_stays_safe():
     model = line_model()
     np.testing.assert_allclose(recovery.predict_next(model, jnp.array([[0.0]] * 3), jnp.arange(3), 3)[:, 0],
                                [0.05, -0.05, 0.0], atol=1e-3)
-    obs = jnp.array([[0.15], [0.0], [-0.15]])
+    obs = jnp.array([[0.15], [0.0], [-0.18]])
     candidates = jnp.array([[0] * 10, [2] * 10, [1] * 10])  # pi pushes envs 0 and 2 over their nearest bound
-    action, n_safe = plan(model, obs, candidates, jax.random.PRNGKey(0), spec=LINE, n_actions=3)
+    action, n_safe = plan(model, obs, candidates, jax.random.PRNGKey(0), spec=LINE, policy=push_right, n_actions=3)
     assert action[0] in (1, 2) and action[2] in (0, 2)  # away from the bound, or hold
     assert int(action[1]) == 2  # holding is safe for the whole horizon: pi's candidate wins the tie
     np.testing.assert_array_equal(n_safe, recovery.HORIZON)
     # Nothing can fail: every sequence ties, and the first candidate is kept.
     wide = EnvSpec("Wide-v0", ("x",), lambda o: abs(o["x"]) < 100.0, epsilon=0.5, n_ss_update=5, penalty=-1.0,
                    epochs=1, discrete=True)
-    action, _ = plan(model, obs, candidates, jax.random.PRNGKey(1), spec=wide, n_actions=3)
+    action, _ = plan(model, obs, candidates, jax.random.PRNGKey(1), spec=wide, policy=push_right, n_actions=3)
     np.testing.assert_array_equal(action, candidates[:, 0])
 
 
-def test_recover_replaces_only_the_first_slots_fallback_rows():
+def test_the_check_follows_pi_from_the_executed_action():
+    model, x = line_model(), jnp.array([[0.12], [0.12], [-0.1]])
+    # 0.12 -> 0.17 (action 0), then pi pushes: 0.22 breaks |x| < 0.2 at the second step; held first, at
+    # the third; from -0.1, -0.05 and then pi holds: never
+    n = path_safe_steps(model, x, jnp.array([0, 2, 0]), spec=LINE, policy=push_right, n_actions=3)
+    np.testing.assert_array_equal(n, [1, 2, recovery.HORIZON])
+    np.testing.assert_array_equal(path_safe_steps(model, x, jnp.array([0, 2, 0]), spec=LINE, policy=hold,
+                                                  n_actions=3), recovery.HORIZON)
+
+
+def test_recover_plans_where_pis_path_breaks_fallbacks_first_and_only_with_a_fitted_model():
     model = line_model()
     E = recovery.SLOTS + 3
-    obs = jnp.full((E, 1), 0.18)
-    candidates = jnp.zeros((E, 10), jnp.int32)  # every candidate pushes over the bound
+    x = jnp.array([0.12] * (E - 2) + [-0.1, 0.12])[:, None]
+    candidates = jnp.zeros((E, 10), jnp.int32)  # every candidate pushes right
     executed = jnp.zeros(E, jnp.int32)
-    fallback = jnp.array([True, False] + [True] * (E - 2))
-    action, planned = recover(model, obs, candidates, fallback, executed, jax.random.PRNGKey(0), spec=LINE, n_actions=3)
-    rows = np.flatnonzero(np.asarray(fallback))[:recovery.SLOTS]
-    np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), rows)
+    fallback = jnp.array([False] * (E - 2) + [True, True])
+    key = jax.random.PRNGKey(0)
+    action, planned = recover(model, x, candidates, fallback, executed, key, spec=LINE, policy=push_right, n_actions=3)
+    # Every path from 0.12 breaks; the one from -0.1 (-0.05, then pi holds left of 0) does not, so that
+    # fallback keeps its action. The fallbacks take the first slots, the other rows the rest in order.
+    rows = [E - 1] + list(range(recovery.SLOTS - 2))
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), sorted(rows))
     assert (np.asarray(action)[rows] != 0).all() and (np.asarray(action)[~np.asarray(planned)] == 0).all()
-    same, none = recover(model, obs, candidates, jnp.zeros(E, bool), executed, jax.random.PRNGKey(0), spec=LINE,
-                         n_actions=3)
-    np.testing.assert_array_equal(same, executed)
-    assert not np.asarray(none).any()
+    # pi's own path safe everywhere (it holds after the executed push), or a model never fitted: nothing changes
+    for arrays, policy in ((model, hold), (dict(model, ready=np.asarray(False)), push_right)):
+        same, none = recover(arrays, x, candidates, fallback, executed, key, spec=LINE, policy=policy, n_actions=3)
+        np.testing.assert_array_equal(same, executed)
+        assert not np.asarray(none).any()
 
 
 def test_dynamics_model_keeps_the_latest_transitions_within_episodes_and_learns_them():
