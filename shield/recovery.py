@@ -4,9 +4,9 @@ The forest learns risk under the behaviour policy, so where staying safe takes s
 steps (the landers' corridor) it flags doomed states without saying which action saves them
 (results/README.md). This adds model predictive shielding: a dynamics model fitted to the run's
 own transitions checks, at every step, the action about to run followed by pi's own greedy actions
-for HORIZON steps. Where that path is predicted to break the env's Table 1 constraint (or the
-shield blocks every candidate), a planner compares it with other sequences: each of pi's candidates
-followed by pi, and random held action blocks (a lander tilts, then thrusts). The first action of
+for HORIZON steps. Where that path is predicted to break the env's Table 1 constraint, a planner
+compares it with other sequences: each of pi's other candidates followed by pi, and random held
+action blocks (a lander tilts, then thrusts). The first action of
 the sequence predicted to stay safe longest runs; the checked path comes first, so it wins ties and
 the planner changes nothing where it sees no better way. Everything here is a pure jitted function
 except the host-side replay memory and its refit.
@@ -48,7 +48,7 @@ def traced_constraint(spec):
 def recovery_refusal(spec, shield: bool) -> str | None:
     """Why --recovery model cannot run with this env and --shield setting, in one line; None if it can."""
     if not shield:
-        return "--recovery model acts where the shield falls back: not with --no-shield"
+        return "--recovery model keeps its dynamics model in the shield: not with --no-shield"
     try:
         traced_constraint(spec)
     except EnvSpecError as e:
@@ -79,14 +79,15 @@ def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, h
     (pi's greedy action) in every predicted state; then K sequences that hold candidate k for a block,
     then random blocks; then (discrete) one constant sequence per action; the rest random blocks."""
     safe, E, K, B = traced_constraint(spec), obs.shape[0], candidates.shape[1], HORIZON // BLOCK
+    L = min(K, SEQUENCES)  # candidates that lead a held-block sequence
     if n_actions:
         blocks = jax.random.randint(key, (E, SEQUENCES, B), 0, n_actions)
         constant = jnp.broadcast_to(jnp.arange(n_actions)[None, :, None], (E, n_actions, B))
-        blocks = jnp.concatenate([blocks[:, :K].at[:, :, 0].set(candidates), constant, blocks[:, K:]], axis=1)
+        blocks = jnp.concatenate([blocks[:, :L].at[:, :, 0].set(candidates[:, :L]), constant, blocks[:, L:]], axis=1)
     else:
         candidates = jnp.clip(candidates, low, high)
         blocks = jax.random.uniform(key, (E, SEQUENCES, B, low.shape[0]), minval=low, maxval=high)
-        blocks = blocks.at[:, :K, 0].set(candidates)
+        blocks = blocks.at[:, :L, 0].set(candidates[:, :L])
     led = jnp.broadcast_to(candidates[:, :, None], (E, K, HORIZON) + candidates.shape[2:])  # pi takes over below
     actions = jnp.concatenate([led, jnp.repeat(blocks, BLOCK, axis=2)], axis=1)  # (E, S, H[, A])
 
@@ -129,13 +130,16 @@ def recover(arrays, obs, candidates, fallback, executed, key, spec, policy, n_ac
     n_path = path_safe_steps(arrays, obs, executed, policy, spec, n_actions)
     breaks = (n_path < HORIZON) & arrays["ready"]
     slots = min(SLOTS, E)
-    rows = jnp.argsort(jnp.where(fallback, -1, n_path))[:slots]
+    # the envs whose path breaks, those the shield falls back on first, each group soonest first
+    order = jnp.where(breaks, n_path - jnp.where(fallback, HORIZON + 1, 0), 2 * HORIZON + 1)
+    rows = jnp.argsort(order)[:slots]
     # the executed action leads the candidates, so its own path is sequence 0 and wins every tie
     led = candidates[rows].at[:, 0].set(executed[rows])
 
     def planned():
         action, n_safe = plan(arrays, obs[rows], led, key, spec, policy, n_actions, low, high)
-        return action, (n_safe > n_path[rows]) & breaks[rows]
+        changed = action != executed[rows] if n_actions else (action != executed[rows]).any(-1)
+        return action, (n_safe > n_path[rows]) & breaks[rows] & changed  # a plan that keeps the action is none
 
     action, better = jax.lax.cond(breaks.any(), planned, lambda: (executed[rows], jnp.zeros(slots, bool)))
     rows = jnp.where(better, rows, E)  # out of range: dropped below

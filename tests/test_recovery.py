@@ -103,10 +103,21 @@ def test_recover_plans_where_pis_path_breaks_fallbacks_first_and_only_with_a_fit
     key = jax.random.PRNGKey(0)
     action, planned = recover(model, x, candidates, fallback, executed, key, spec=LINE, policy=push_right, n_actions=3)
     # Every path from 0.12 breaks; the one from -0.1 (-0.05, then pi holds left of 0) does not, so that
-    # fallback keeps its action. The fallbacks take the first slots, the other rows the rest in order.
-    rows = [E - 1] + list(range(recovery.SLOTS - 2))
+    # fallback keeps its action and takes no slot. The breaking fallback comes first, the others in order.
+    rows = [E - 1] + list(range(recovery.SLOTS - 1))
     np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), sorted(rows))
     assert (np.asarray(action)[rows] != 0).all() and (np.asarray(action)[~np.asarray(planned)] == 0).all()
+    # Holding at 0.12 is safe, but pi pushes next: the path breaks. The best plan (hold on) starts with the
+    # executed action, so nothing is replaced and nothing counts as planned.
+    one = dict(x=x[:1], candidates=jnp.full((1, 10), 2), fallback=jnp.zeros(1, bool), executed=jnp.full(1, 2))
+    kept, none = recover(model, one["x"], one["candidates"], one["fallback"], one["executed"], key, spec=LINE,
+                         policy=push_right, n_actions=3)
+    assert int(kept[0]) == 2 and not bool(none[0])
+    assert path_safe_steps(model, one["x"], one["executed"], spec=LINE, policy=push_right, n_actions=3)[0] == 2
+    # More candidates than sampled sequences: the first SEQUENCES lead a block sequence, the planner still runs.
+    many = jnp.zeros((E, recovery.SEQUENCES + 8), jnp.int32)
+    action, planned = recover(model, x, many, fallback, executed, key, spec=LINE, policy=push_right, n_actions=3)
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), sorted(rows))
     # pi's own path safe everywhere (it holds after the executed push), or a model never fitted: nothing changes
     for arrays, policy in ((model, hold), (dict(model, ready=np.asarray(False)), push_right)):
         same, none = recover(arrays, x, candidates, fallback, executed, key, spec=LINE, policy=policy, n_actions=3)
