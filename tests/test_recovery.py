@@ -1,6 +1,6 @@
 """--recovery model (shield/recovery.py) on hand-made cases: the traced constraint against the
 per-observation one, the planner against a hand-built model whose best action is known, the
-fallback rows it may replace, and the dynamics model's memory and fit."""
+model's check of pi's path and the rows it may replace, and the dynamics model's memory and fit."""
 
 import numpy as np
 import jax
