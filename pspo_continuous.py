@@ -48,7 +48,7 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 
 
 # beyond the paper: the departures of PSPO+ (README "Design decisions"). An option left unset takes its
-# variant's value; `paper` is Algorithm 1 as published (and as this file always ran), `plus` the
+# variant's value; `paper` is Algorithm 1 as published (but for when a refit takes effect: --shield-fit), `plus` the
 # combination chosen from the screening in results/README.md, the same on every environment.
 VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "distill_ub_weight": "once",
@@ -146,12 +146,13 @@ class Args:
     """trees in the random forest"""
     shield_max_depth: Annotated[Optional[int], DESCRIBED] = None
     """maximum tree depth (default: unlimited, as sklearn)"""
-    shield_memory: int = 20_000
-    """safe samples kept in the shield's reservoir (every unsafe sample is kept)"""
-    shield_fit: Literal["paper", "background"] = "paper"
-    """beyond the paper: "background" fits the forest on another thread while collection goes on (sklearn
-    builds trees without the GIL); each fit takes effect at the next refit or at the end of its epoch,
-    steps fixed in advance, so runs stay reproducible (but differ from "paper", where it takes effect at once)"""
+    shield_memory: int = 5_000
+    """safe samples kept in the shield's reservoir (every unsafe sample is kept); a refit's cost grows with it"""
+    shield_fit: Literal["paper", "background"] = "background"
+    """beyond the paper, the default (as safe in 5-seed runs: README "Design decisions"): "background" fits the
+    forest on another thread while collection goes on (sklearn builds trees without the GIL); each fit takes
+    effect at the next refit or at the end of its epoch, steps fixed in advance, so runs stay reproducible;
+    "paper" puts each fit in force at once (Algorithm 1 L27)"""
     shield_init: Annotated[Optional[str], DESCRIBED] = None
     """beyond the paper, prior knowledge (not for the Table 2 comparison): an earlier run's directory or shield.pkl
     of the same env and shield kind; its memory starts this run's shield, fitted before the first step, so that

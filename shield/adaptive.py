@@ -76,7 +76,7 @@ class AdaptiveShield:
     failure, holding back the last H - 1 steps until the next block can no longer change them."""
 
     def __init__(self, obs_dim: int, n_actions: int | None = None, action_dim: int | None = None,
-                 epsilon: float = 0.9, n_estimators: int = 50, memory_cap: int = 20_000, seed: int = 0,
+                 epsilon: float = 0.9, n_estimators: int = 50, memory_cap: int = 5_000, seed: int = 0,
                  max_depth: int | None = None, n_jobs: int = 2, feature_names: list[str] | None = None,
                  binary_actions: bool = False, label_horizon: int = 1):
         if (n_actions is None) == (action_dim is None):

@@ -184,11 +184,11 @@ SMOKE = ["--epochs", "2", "--steps-per-epoch", "256", "--num-envs", "4", "--eval
          "--eval-episodes", "2", "--quiet", "--shield-trees", "10"]
 RUNS = {
     # --n-ss-update small, so that the shield is refit (and blocks) inside 2 short epochs.
+    # The default fits in the background (beyond the paper), in force at fixed steps: twice, reproducible.
     "pendulum": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4"],
     "pendulum_again": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4"],
-    # beyond the paper: fits in the background, in force at fixed steps (twice: reproducible)
-    "pendulum_background": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4", "--shield-fit", "background"],
-    "pendulum_background_again": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4", "--shield-fit", "background"],
+    # Algorithm 1 L27 as written: each fit in force at once.
+    "pendulum_paper_fit": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4", "--shield-fit", "paper"],
     "lander": ["--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85", "--n-ss-update", "2"],
     # PSPO+ with every other option as well: it runs and its diagnostics add up.
     "pendulum_plus": ["--env-id", "InvertedPendulum-v2", "--n-ss-update", "4", "--variant", "plus", "--substitute-update",
@@ -295,12 +295,12 @@ def test_determinism(runs):
     assert _strip_timing(runs["pendulum"]["rows"]) == _strip_timing(runs["pendulum_again"]["rows"])
 
 
-def test_background_fits_are_reproducible_and_take_effect_later(runs):
-    paper, bg = runs["pendulum"]["rows"], runs["pendulum_background"]["rows"]
-    assert _strip_timing(bg) == _strip_timing(runs["pendulum_background_again"]["rows"])
-    assert int(bg[-1]["shield_fits"]) > 0
+def test_background_fits_take_effect_later_than_the_papers(runs):
+    bg, paper = runs["pendulum"]["rows"], runs["pendulum_paper_fit"]["rows"]  # bg's reproducibility: test_determinism
+    assert int(bg[-1]["shield_fits"]) > 0 and int(paper[-1]["shield_fits"]) > 0
     # The first fit is of the same memory either way; in the background it is in force only later.
     assert _strip_timing(bg) != _strip_timing(paper)
+    assert json.load(open(os.path.join(runs["pendulum"]["dir"], "config.json")))["shield_fit"] == "background"
 
 
 # -- bad input -------------------------------------------------------------------------------------
