@@ -1,7 +1,10 @@
 """The benchmark's own bookkeeping (benchmarks/speed.py): whole runs side by side (alternating pairs, the ratio
-of the medians, their targets), where a short run's time goes, and the report. The timings are never asserted."""
+of the medians, their targets, where a run's time goes), the report and its command line. The timings are never
+asserted."""
 
 import argparse
+import csv
+import importlib
 import os
 import sys
 
@@ -15,38 +18,63 @@ import speed  # noqa: E402
 from shield import resolve_env  # noqa: E402
 
 REPORT_CTX = {"date": "d", "command": "c", "platform": "p", "cpus": 2, "backend": "cpu", "load_before": "0",
-              "load_after": "0", "versions": {}, "measured": 1, "defaults": {}, "total_s": 1.0, "envs": {}}
+              "load_after": "0", "versions": {}, "defaults": {}, "total_s": 1.0}
+TINY = argparse.Namespace(epochs=1, steps_per_epoch=256, timeout=600.0, keep_runs=None)
 
 
-def test_pspo_gap_splits_the_epoch_into_refits_update_and_collection():
-    # PSPO: 4000 steps at 2,000 sps = a 2 s epoch, 0.8 s of refits over 2 measured epochs = 0.4 s each.
-    runs = {"pspo": {"sps": 2000, "steps_per_epoch": 4000, "fit_measured_s": 0.8, "measured": 2, "update_s": 0.3,
-                     "collect_sps_no_fit": 5000, "sps_no_fit": 2500},
-            "ppo": {"sps": 8000, "steps_per_epoch": 4000, "update_s": 0.1, "collect_sps": 10000}}
-    env = {"gym_id": "LunarLander-v3", "runs": runs,
-           "variants": [("pspo", "PSPO (defaults)", ()), ("ppo", "PPO", ())]}
-    rows = {name: (measured, ok, why) for name, measured, ok, why in speed.targets({"envs": {"LunarLander-v2": env}})}
-    measured, ok, why = rows["LunarLander-v2: PSPO (defaults) sps >= 70% of the PPO ablation's"]
-    assert ok is False and measured == "2,000 / 8,000 = 25% (refits taken out: 31%)"
-    assert why == ("refits 0.40 s of its 2.00 s epoch; update 0.30 s vs PPO's 0.10 s (aux + distillation); "
-                   "collection without refits 5,000 vs PPO's 10,000 steps/s (shield query, blocked candidates)")
-    runs["pspo"]["compile_measured_s"] = 1.0  # 0.5 s an epoch of recompiles: named, since update_s holds them
-    assert "; recompiles 0.50 s an epoch (" in speed.pspo_gap(env, "pspo")
+def comparisons(*envs):
+    return [c for env in envs for c in speed.comparisons([(env, resolve_env(env, verbose=False))])]
+
+
+def test_whole_run_sums_where_the_time_goes_from_the_metrics_csv(monkeypatch):
+    """A fake training process writes two epochs of metrics.csv; a failing one writes nothing."""
+    rows = [{"wall_time": 10.0, "collect_seconds": 6.0, "update_seconds": 3.0, "shield_fit_seconds": 1.0,
+             "compile_seconds": 2.0, "shield_fits": 3, "cumulative_failures": 4, "cumulative_episodes": 20},
+            {"wall_time": 18.0, "collect_seconds": 5.0, "update_seconds": 2.5, "shield_fit_seconds": 0.8,
+             "compile_seconds": 0.5, "shield_fits": 5, "cumulative_failures": 7, "cumulative_episodes": 45}]
+    commands = []
+
+    def fake_run(cmd, timeout):
+        commands.append(cmd)
+        if "--variant" in cmd:
+            return 1, "", "Traceback ...\nValueError: boom\n\n", 3.0
+        os.makedirs(os.path.join(cmd[-1], "run1"))
+        with open(os.path.join(cmd[-1], "run1", "metrics.csv"), "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        return 0, "", "", 20.0
+
+    monkeypatch.setattr(speed, "run", fake_run)
+    r = speed.whole_run(["pspo_discrete.py", "--env-id", "CartPole-v1"], TINY)
+    assert commands[0][1:-1] == ["pspo_discrete.py", "--env-id", "CartPole-v1", "--epochs", "1",
+                                 "--steps-per-epoch", "256", "--quiet", "--output-dir"]
+    assert r["command"] == "python pspo_discrete.py --env-id CartPole-v1 --epochs 1 --steps-per-epoch 256 --quiet"
+    assert {k: r[k] for k in ("seconds", "epochs", "wall_s", "fits", "failed", "episodes")} == \
+        {"seconds": 20.0, "epochs": 2, "wall_s": 18.0, "fits": 5, "failed": 7, "episodes": 45}
+    assert [r[k] for k in ("collect_s", "update_s", "fit_s", "compile_s")] == pytest.approx([11.0, 5.5, 1.8, 2.5])
+    assert r["fit_share"] == pytest.approx(1.8 / 18.0)
+    failed = speed.whole_run(["pspo_discrete.py", "--variant", "plus"], argparse.Namespace(**{
+        **vars(TINY), "epochs": None, "steps_per_epoch": None}))
+    assert failed == {"command": "python pspo_discrete.py --variant plus --quiet", "seconds": 3.0,
+                      "error": "rc=1, 0 epochs; ValueError: boom"}
 
 
 def test_whole_runs_alternate_and_report_the_ratio_of_the_medians(capsys):
     """Real runs of PSPO+ and PPO on CartPole at a tiny budget (1 epoch of 256 steps), two pairs."""
-    cartpole = speed.comparisons([("CartPole-v1", resolve_env("CartPole-v1", verbose=False))])
-    assert [c[0] for c in cartpole] == ["CartPole-v1: PSPO (the paper's experiment)", "CartPole-v1: PSPO+"]
-    opts = argparse.Namespace(epochs=1, steps_per_epoch=256, timeout=600.0, keep_runs=None)
-    (c,) = speed.whole_runs(cartpole[1:], 2, opts)
+    cartpole = comparisons("CartPole-v1")
+    assert [c[0] for c in cartpole] == ["CartPole-v1: PSPO+"]
+    (c,) = speed.whole_runs(cartpole, 2, TINY)
     runs = c["runs"]
     assert [(r["pair"], r["side"]) for r in runs] == [(1, "PSPO"), (1, "PPO"), (2, "PPO"), (2, "PSPO")]
     assert [r.get("error") for r in runs] == [None] * 4 and {r["epochs"] for r in runs} == {1}
     budget = "--epochs 1 --steps-per-epoch 256 --quiet"
     assert runs[0]["command"] == f"python pspo_discrete.py --env-id CartPole-v1 --variant plus {budget}"
     assert runs[1]["command"] == f"python pspo_discrete.py --env-id CartPole-v1 --no-shield --no-aux {budget}"
-    assert runs[1]["fits"] == 0 and runs[0]["fit_share"] is not None
+    assert runs[1]["fits"] == 0 and runs[1]["fit_s"] == 0.0 and runs[0]["fit_share"] is not None
+    # The scripts write the columns the split of a run's time reads, and an epoch is collection + update.
+    assert all(0 < r["collect_s"] and 0 < r["update_s"] and r["collect_s"] + r["update_s"] <= r["wall_s"] + 1e-6
+               for r in runs)
     seconds = {(r["pair"], r["side"]): r["seconds"] for r in runs}
     pspo, ppo = ([seconds[p, side] for p in (1, 2)] for side in ("PSPO", "PPO"))
     assert c["pairs"] == [1, 2]
@@ -68,54 +96,101 @@ def test_whole_runs_alternate_and_report_the_ratio_of_the_medians(capsys):
                 "whole run <= 1.3x its PPO ablation's"] is None
 
 
-def test_whole_run_targets_at_the_table2_budget(monkeypatch):
-    """Hand-made run seconds: medians over the pairs where both runs finished, the targets met or missed."""
-    seconds = {"--variant": [60.0, 66.0], "--epsilon": [124.0, 130.0], "plain": [50.0, 80.0]}
-    ppo_seconds = iter([40.0, 50.0, 60.0, 100.0, 100.0, 100.0, 30.0, 40.0])
-
-    def fake_run(cmd, opts):
+def fake_whole_run(seconds):
+    """A whole run of hand-made seconds: PSPO's per kind of command ("--variant" or "--epsilon") in the order
+    run, PPO's from an iterator; PSPO fits 10 times for 1 s each."""
+    def fake(cmd, opts):
+        run = {"command": " ".join(cmd), "epochs": 2, "wall_s": 50.0, "failed": 1, "episodes": 9}
         if "--no-shield" in cmd:
-            return {"seconds": next(ppo_seconds), "compile_s": 2.0, "fit_s": 0.0, "fits": 0, "fit_share": 0.0}
-        kind = next((k for k in ("--variant", "--epsilon") if k in cmd), "plain")
-        fits = 0 if kind == "plain" else 10
-        return {"seconds": seconds[kind].pop(0), "compile_s": 3.0, "fit_s": 1.0 * fits, "fits": fits,
-                "fit_share": 0.2 if kind == "--epsilon" else 0.05 if fits else 0.0}
+            return {**run, "seconds": next(seconds["PPO"]), "collect_s": 20.0, "update_s": 10.0, "fit_s": 0.0,
+                    "compile_s": 2.0, "fits": 0, "fit_share": 0.0}
+        kind = "--variant" if "--variant" in cmd else "--epsilon"
+        return {**run, "seconds": seconds[kind].pop(0), "collect_s": 40.0, "update_s": 15.0, "fit_s": 10.0,
+                "compile_s": 3.0, "fits": 10, "fit_share": 0.2 if kind == "--epsilon" else 0.05}
+    return fake
 
-    calls = []
+
+def test_whole_run_targets_at_the_table2_budget(monkeypatch):
+    """Medians over the pairs where both runs finished, the ratios' and fit shares' targets met or missed."""
+    seconds = {"--variant": [50.0, 56.0], "--epsilon": [124.0, 130.0], "PPO": iter([40.0, 50.0, 100.0, 100.0, 30.0, 40.0])}
+    monkeypatch.setattr(speed, "whole_run", fake_whole_run(seconds))
+    cartpole, user, plus_llc = comparisons("CartPole-v1", "LunarLanderContinuous-v2")
+    assert user[1:3] == (["pspo_continuous.py", "--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85"],
+                         ["pspo_continuous.py", "--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85",
+                          "--no-shield", "--no-aux"])
+    whole = speed.whole_runs([cartpole, user], 2, None)
+    seconds["--variant"] = [90.0]
+    fake, calls = speed.whole_run, []
 
     def first_fails(cmd, opts):  # LunarLanderContinuous's PSPO+ run of pair 1: only pair 2 counts
         calls.append(cmd)
-        return {"seconds": 1.0, "error": "rc=1, 0 epochs; boom"} if len(calls) == 1 else fake_run(cmd, opts)
+        return {"seconds": 1.0, "error": "rc=1, 0 epochs; boom"} if len(calls) == 1 else fake(cmd, opts)
 
-    comps = [c for env in ("CartPole-v1", "LunarLanderContinuous-v2")
-             for c in speed.comparisons([(env, resolve_env(env, verbose=False))])]
-    monkeypatch.setattr(speed, "whole_run", fake_run)
-    whole = speed.whole_runs(comps[:3], 2, None)
-    seconds["--variant"] = [90.0]
     monkeypatch.setattr(speed, "whole_run", first_fails)
-    paper, plus_cp, user, plus_llc = whole + speed.whole_runs(comps[3:], 2, None)
-    assert (paper["ratio"], plus_cp["ratio"], user["ratio"]) == (65.0 / 45.0, 63.0 / 80.0, 127.0 / 100.0)
+    plus_cp, user, plus_llc = whole + speed.whole_runs([plus_llc], 2, None)
+    assert [r["side"] for r in plus_llc["runs"]] == ["PSPO", "PPO", "PPO", "PSPO"]
+    assert (plus_cp["ratio"], user["ratio"]) == (53.0 / 45.0, 127.0 / 100.0)
+    assert plus_cp["pair_ratios"] == [50.0 / 40.0, 56.0 / 50.0]
     assert plus_llc["pairs"] == [2] and plus_llc["ratio"] == 90.0 / 40.0 and plus_llc["pair_ratios"] == [90.0 / 40.0]
-    rows = {name: (measured, ok, why) for name, measured, ok, why in speed.targets({"envs": {}, "whole": whole})}
-    assert rows["`python pspo_discrete.py --env-id CartPole-v1` (the Table 2 budget) under 60 s"][:2] == ("65.0 s", False)
+    rows = {name: (measured, ok, why) for name, measured, ok, why in speed.targets({"whole": [plus_cp, user, plus_llc]})}
     user_row = rows["LunarLanderContinuous-v2: the user's command, `python pspo_continuous.py --env-id "
                     "LunarLanderContinuous-v2 --epsilon 0.85`: whole run <= 1.2x its PPO ablation's"]
     assert user_row == ("127.0 / 100.0 s = 1.27x", False,
-                        "fitting 10.0 s of PSPO's 127.0 s (10 fits); compiles 3.0 s against PPO's 2.0 s; "
-                        "the rest 114.0 s against PPO's 98.0 s (collection and update: section 1)")
+                        "of PSPO's 127.0 s against PPO's 100.0 s: fitting (10 fits) 10.0 s against 0.0 s; "
+                        "compiles 3.0 s against 2.0 s; collection without fits 30.0 s against 20.0 s; "
+                        "update 15.0 s against 10.0 s")
     assert rows["CartPole-v1: PSPO+, `python pspo_discrete.py --env-id CartPole-v1 --variant plus`: "
-                "whole run <= 1.3x its PPO ablation's"][1] is True
+                "whole run <= 1.3x its PPO ablation's"][:2] == ("53.0 / 45.0 s = 1.18x", True)
+    assert rows["LunarLanderContinuous-v2: PSPO+, `python pspo_continuous.py --env-id LunarLanderContinuous-v2 "
+                "--variant plus`: whole run <= 1.3x its PPO ablation's"][1] is False
     assert rows["LunarLanderContinuous-v2: the user's command: shield fitting <= 10% of the PSPO run's wall time"][:2] \
         == ("20.0%", False)
     assert rows["CartPole-v1: PSPO+: shield fitting <= 10% of the PSPO run's wall time"][:2] == ("5.0%", True)
-    assert not any("PSPO (the paper's experiment): shield fitting" in name for name in rows)  # epsilon 1: no fits
 
 
 def test_start_up_target_takes_the_median_of_the_measured_seconds():
-    ctx = {**REPORT_CTX, "first_step": [(("pspo_discrete.py", "--epsilon", "0.6"), [2.4, 1.5, 1.9])]}
+    ctx = {**REPORT_CTX, "whole": [], "first_step": [(("pspo_discrete.py", "--epsilon", "0.6"), [2.4, 1.5, 1.9])]}
     rows = {name: (measured, ok) for name, measured, ok, _ in speed.targets(ctx)}
     first = rows["`python pspo_discrete.py --epsilon 0.6`: process start to the first env step <= 2 s (warm compilation cache)"]
     assert first == ("1.90 s", True)  # the median of 2.4, 1.5, 1.9
+    assert [ok for name, (_, ok) in rows.items() if name.startswith("whole runs (section 1)")] == [None]
     report = speed.build_report(ctx)
-    assert "## 3. Start-up" in report and "median 1.90 s (2.40, 1.50, 1.90)" in report
-    assert "## 2. Whole runs side by side\n\nNot measured in this run: `python benchmarks/speed.py --whole-runs 2`" in report
+    assert "## 2. Start-up" in report and "median 1.90 s (2.40, 1.50, 1.90)" in report
+    assert "## 1. Whole runs side by side\n\nNot measured in this run (`--whole-runs 0`)" in report
+
+
+def test_main_quick_writes_and_prints_the_report(monkeypatch, tmp_path, capsys):
+    """--quick: section 1 at a tiny budget (the targets then n/a), one start-up timing; the scripts' defaults."""
+    seconds = {"--variant": [60.0, 66.0], "PPO": iter([40.0, 50.0])}
+    budgets = []
+
+    def fake(cmd, opts):
+        budgets.append(speed.budget_flags(opts))
+        return fake_whole_run(seconds)(cmd, opts)
+
+    monkeypatch.setattr(speed, "whole_run", fake)
+    monkeypatch.setattr(speed, "first_step_seconds", lambda cmd, repeats, timeout: [1.0] * repeats)
+    out = tmp_path / "speed.md"
+    speed.main(["--envs", "CartPole-v1", "--quick", "--out", str(out)])
+    report = out.read_text()
+    assert report in capsys.readouterr().out
+    assert budgets == [["--epochs", "1", "--steps-per-epoch", "256"]] * 4
+    for script in ("pspo_discrete", "pspo_continuous"):  # the Args defaults of both scripts
+        d = importlib.import_module(script).Args()
+        assert f"{script}.py: shield_memory {d.shield_memory}, shield_fit {d.shield_fit}, num_envs {d.num_envs}, " in report
+    assert "| 2 | 63.0 | 45.0 | 1.40 | 1.50, 1.32 |" in report and "median 1.00 s (1.00)" in report
+    assert "**missed**" not in report.split("## Targets")[1].split("first env step")[0]  # n/a at a quick budget
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--whole-runs", "-1"], "--whole-runs must be >= 0"),
+    (["--epochs", "0"], "--epochs and --steps-per-epoch >= 1"),
+    (["--envs", "NoSuchEnv-v0"], "NoSuchEnv"),
+    (["--whole-runs", "two"], "invalid int value"),
+])
+def test_bad_input_is_one_line_and_a_non_zero_exit(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        speed.main([*argv, "--out", str(tmp_path / "speed.md")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert ": error: " in err[-1] and message in err[-1] and not (tmp_path / "speed.md").exists()
