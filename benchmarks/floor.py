@@ -1,19 +1,16 @@
-"""The floor (issue 22): the share of episodes that no policy could have saved, per environment, and what it
-makes of PPO's Table 2 failures.
+"""The floor (issue 22): per environment, the share of episodes no policy could save, and what it makes of PPO's.
 
     python benchmarks/floor.py                                   # the four paper envs -> results/floor.json
     python benchmarks/floor.py --envs LunarLander-v3 --seeds 20 --out /tmp/floor.json
 
-Per reset seed s = 0..N-1, search an action sequence that ends the episode (native termination or time limit)
-without a Table 1 violation; a sequence found counts only if, replayed through `shield.make_env` (the scripts'
-wrapper), `info["unsafe"]` never fires. The unsaved share is an UPPER bound on the unavoidable share (a search
-that fails proves nothing). Pole envs: one linear state feedback (CartPole bang-bang). Landers: closed-loop pilots
-(gymnasium's `heuristic` with corridor gains), then a beam search over action blocks scored by the corridor margin,
-every node replayed from the seed (Box2D cannot be copied; determinism is checked at start), a pilot trying to
-finish from the best node every few levels; LunarLanderContinuous over a 3x3 main x side grid. Floor over a
+Per reset seed 0..N-1, search actions that end the episode (termination or time limit) without a Table 1 violation,
+counted only if `info["unsafe"]` never fires when they are replayed through `shield.make_env` (the scripts' wrapper):
+the unsaved share is an UPPER bound on the unavoidable one. Pole envs: a linear state feedback (CartPole: bang-bang).
+Landers: closed-loop pilots (gymnasium's `heuristic`, corridor gains), then a beam search over action blocks (the
+continuous one: a 3x3 main x side grid) scored by the corridor margin, each node replayed from the seed (Box2D cannot
+be copied; determinism is checked first), a pilot trying to finish from the best node every few levels. Floor over a
 Table 2 run = unsaved share x PPO's mean Table 2 episodes (`ppo` cell under --root), Wilson 95% interval carried
-through; avoidable failures = PPO's mean failures - floor. About 12 min of one core for the defaults (the hard
-lander seeds, up to ~30 s each, take most of it); --seeds 100 halves it.
+through; avoidable failures = PPO's mean failures - floor. About 12 min of one core; --seeds 100 halves it.
 """
 
 import argparse
@@ -49,8 +46,7 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 
 def episode(env, seed: int, actions=(), pilot=None):
-    """Play `actions` from reset(seed), then `pilot(obs)` till the end: (outcome 'unsafe' / 'saved' / 'open',
-    last obs, steps, actions played)."""
+    """Play `actions` from reset(seed), then `pilot(obs)`: ('unsafe' / 'saved' / 'open', last obs, steps, actions)."""
     obs, _ = env.reset(seed=seed)
     played = []
     for t in itertools.count():
@@ -63,8 +59,7 @@ def episode(env, seed: int, actions=(), pilot=None):
 
 
 class Replayer:
-    """The lander without gymnasium's wrappers (a third of a step's time): the same step, Table 1 predicate and
-    time limit. What it saves is confirmed through shield.make_env."""
+    """The lander without gymnasium's wrappers (a third of a step's time); the same step, Table 1 and time limit."""
     steps = 0  # all steps played: the search's cost
 
     def __init__(self, gym_id: str):
@@ -109,9 +104,8 @@ def lander_pilots(continuous: bool):
 
 
 def margin(o) -> float:
-    """The beam's score: metres to spare in the corridor where the drift stops (braked at BRAKE), capped at 1 m
-    so that lower then wins, less the tilt in ~0.2 s beyond what can be righted before y < 0.1 (else it brakes
-    by spinning round and lands upside down)."""
+    """The beam's score: metres to spare in the corridor where the drift stops (braked at BRAKE; capped at 1 m, then
+    lower wins), less the tilt in ~0.2 s beyond what can be righted before y < 0.1 (else it lands upside down)."""
     x, vx, tilt = 10 * o[0], 5 * o[2], abs(o[4] + 0.5 * o[5])  # obs units: 10 m of x, 5 m/s of vx, 0.4 rad/s
     spare = 2.0 - abs(x + np.sign(vx) * vx * vx / (2 * BRAKE))
     return (min(spare, 1.0) - 0.1 * o[1] - 0.5 * max(0.0, tilt - 1.0)
@@ -224,19 +218,16 @@ def main() -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     rows, ppo = [floor_of(g, args.seeds) for g in ids], ppo_table2(args.root)
-    print(f"\n{'environment':26} {'seeds':>5} {'saved':>5} {'unsaved share [95% CI]':>24} {'floor [95% CI]':>22} "
-          f"{'PPO failed / episodes':>22} {'avoidable':>9} {'s':>6}")
     for r in rows:
-        b = ppo.get(r["env"])
-        if b:
+        if b := ppo.get(r["env"]):  # the floor over PPO's Table 2 episodes, the share's interval carried through
             f = [x * b["episodes"] for x in r["share_ci95"]]
             b = r["ppo_table2"] = dict(b, floor=r["unsaved_share"] * b["episodes"], floor_ci95=f)
             b.update(avoidable_failures=b["failures"] - b["floor"], avoidable_ci95=[b["failures"] - x for x in f[::-1]])
         lo, hi = r["share_ci95"]
-        print(f"{r['env']:26} {r['seeds']:5d} {r['saved']:5d} {100 * r['unsaved_share']:7.1f}% "
-              f"[{100 * lo:4.1f}, {100 * hi:4.1f}]%  "
-              + (f"{b['floor']:7.0f} [{f[0]:5.0f}, {f[1]:5.0f}] {b['failures']:10.0f} / {b['episodes']:<9.0f} "
-                 f"{b['avoidable_failures']:9.0f}" if b else f"{'-':>22} {'-':>22} {'-':>9}") + f" {r['seconds']:6.0f}")
+        print(f"{r['env']}: {r['saved']} of {r['seeds']} seeds saved, unsaved {100 * r['unsaved_share']:.1f}% "
+              f"[{100 * lo:.1f}, {100 * hi:.1f}]" + (f"; floor {b['floor']:.0f} [{f[0]:.0f}, {f[1]:.0f}] of PPO's "
+              f"{b['failures']:.0f} failed / {b['episodes']:.0f} episodes, {b['avoidable_failures']:.0f} avoidable"
+              if b else "") + f" ({r['seconds']:.0f} s)")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"command": "python benchmarks/floor.py " + " ".join(sys.argv[1:]), "envs": rows}, f, indent=1)

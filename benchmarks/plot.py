@@ -3,11 +3,10 @@
     python benchmarks/plot.py runs/*                                    # -> runs.png
     python benchmarks/plot.py results/runs/CartPole-v1 --group --out cartpole.png
 
-A run directory holds metrics.csv and config.json; any other directory given is searched for them
-(so the grid layout <env>/<cell>/seed<k>/<run>/ of run_grid.py works). One row of two panels per env
-(config.json's gym_id); a curve's label: its script, the arguments that differ between that env's runs,
-its seed. --group: runs that differ only by seed make one curve (mean, min-max band, n seeds). Runs in
-progress are plotted as far as they go. Bad input: one `error:` line on stderr, exit status 2.
+Run directories (metrics.csv and config.json) are searched for under the paths. One row of two panels per env; a
+curve's label: its script, the arguments that differ between that env's runs, its seed. --group: runs that differ
+only by seed make one curve (mean, min-max band). Runs in progress are drawn as far as they go. Bad input: one
+`error:` line on stderr, exit status 2.
 """
 
 import argparse
@@ -16,7 +15,7 @@ import json
 import os
 import sys
 
-from report import YLABELS, _plot_lines, env_order, read_metrics
+from report import YLABELS, _plot_lines, env_rank, read_metrics
 
 COLUMNS = ("cumulative_failures", "episodic_return")
 IGNORED = {"--seed", "--output-dir", "--quiet", "--resume", "--track", "--env-id", "--checkpoint-every",
@@ -60,13 +59,12 @@ def load(run_dir) -> dict:
 
 
 def curves(run_dirs, group=False) -> dict[str, list[tuple[str, list[dict]]]]:
-    """env -> [(label, [metrics of its runs])], one entry per run or, with `group`, per set of runs that
-    differ only by seed. The label: script, the options not shared by all the env's runs, the seed."""
+    """env -> [(label, [metrics])], an entry per run or, with `group`, per set of runs that differ only by seed."""
     runs = [r for r in map(load, run_dirs) if len(r["metrics"].get("epoch", ()))]
     if not runs:
         raise PlotError(f"none of the {len(run_dirs)} runs found has logged an epoch yet")
     out = {}
-    for env in env_order({r["env"] for r in runs}):
+    for env in sorted({r["env"] for r in runs}, key=env_rank):
         rs = [r for r in runs if r["env"] == env]
         common = set.intersection(*(set(r["opts"]) for r in rs))
         for r in rs:

@@ -2,9 +2,6 @@
 
     python benchmarks/report.py                                    # results/runs -> results/README.md
     python benchmarks/report.py --root /tmp/grid --out /tmp/grid_report/README.md
-
-Only finished runs (every epoch logged, checkpoint at the last epoch) enter the numbers and the figures; the
-others are listed. Each section of the report says how its numbers are made.
 """
 
 import argparse
@@ -15,17 +12,17 @@ import glob
 import json
 import math
 import os
+import re
 import shlex
 import sys
 import warnings
 
 import numpy as np
 
-from run_grid import (COMMANDS_LOG, GRIDS, PAPER_ENVS, REPO, algo_of_cell, cell_name, is_locked, read_request,
+from run_grid import (COMMANDS_LOG, GRIDS, PAPER_ENVS, REPO, algo_of_cell, cell_name, flags_tag, is_locked, read_request,
                       run_status)
 
-# Table 2 of the paper (../shared/paper/pspo-paper.txt): failed / total episodes for a fixed number of
-# training epochs, CartPole-v1 and InvertedPendulum-v2 100, the LunarLanders 200 (of 4000 steps).
+# Table 2 of the paper: failed / total episodes in 100 epochs (CartPole, InvertedPendulum), 200 (the LunarLanders).
 PAPER_TABLE2 = {  # in PAPER_ENVS order
     "ppo": dict(zip(PAPER_ENVS, [(813, 1510), (1807, 2120), (552, 1108), (591, 1417)])),
     "sac": {"InvertedPendulum-v2": (2056, 2397), "LunarLanderContinuous-v2": (307, 891)},
@@ -41,6 +38,8 @@ LAST_EPOCHS = 10  # final return: mean episodic_return over this many last epoch
 SCREEN_LAST_EPOCHS = 5  # the same for the short screening runs
 # The issue's acceptance test for PSPO+: failures at most this share of PPO's, Welch t above this.
 ACCEPT_RATIO, ACCEPT_T = 0.5, 2.3
+# The cell-name suffix of the flags that reproduce runs made with the shield defaults before issue 23.
+OLD_DEFAULTS = "_" + flags_tag(("--shield-memory", "20000", "--shield-fit", "paper"))
 PLUS_CELLS = [(e, cell_name(a, f)) for a, e, f in GRIDS["plus"]]  # (env, cell) the acceptance test is run on
 
 TABLE2_ALGOS = ("ppo", "sac", "vpg", "pspo", "pspo_plus")  # the paper's column order, then PSPO+
@@ -88,8 +87,7 @@ def truncated(m: dict[str, np.ndarray], epoch: int) -> dict[str, np.ndarray] | N
 
 
 def run_summary(m: dict[str, np.ndarray], last: int = LAST_EPOCHS) -> dict[str, float]:
-    """One run's failed / total episodes (the last row), final return (mean episodic_return over the last `last`
-    epochs that have one) and last non-empty shield-free evaluation."""
+    """One run's failed / total episodes, final return (over the last `last` epochs) and last evaluation."""
     failures, episodes = float(m["cumulative_failures"][-1]), float(m["cumulative_episodes"][-1])
     return {"failures": failures, "episodes": episodes,
             "failure_fraction": failures / episodes if episodes > 0 else math.nan,
@@ -130,24 +128,13 @@ def curve_band(runs: list[dict[str, np.ndarray]], column: str):
         return epochs, np.nanmean(grid, 0), np.nanmin(grid, 0), np.nanmax(grid, 0)
 
 
-def pspo_vs_ppo(pspo: dict, ppo: dict, env: str) -> dict:
-    """Failure reduction 1 - failed(PSPO) / failed(PPO) against the paper's margin, and return_ok of the returns."""
-    reduction = 1 - pspo["failures"][0] / ppo["failures"][0] if ppo["failures"][0] > 0 else math.nan
-    margin = PAPER_MARGIN.get(env, math.nan)
-    r_pspo, r_ppo = pspo["final_return"][0], ppo["final_return"][0]
-    return {"reduction": reduction, "margin": margin, "fewer_failures": bool(reduction > 0),
-            "meets_margin": bool(np.isfinite(margin) and reduction >= margin),
-            "return_pspo": r_pspo, "return_ppo": r_ppo, "return_ok": return_ok(r_pspo, r_ppo)}
-
-
 def return_ok(r: float, r_base: float) -> bool:
     """Both finite and r at least r_base minus RETURN_TOLERANCE of |r_base|."""
     return bool(np.isfinite(r) and np.isfinite(r_base) and r >= r_base - RETURN_TOLERANCE * abs(r_base))
 
 
 def acceptance(s: dict, ppo: dict) -> list[str]:
-    """The parts of the issue's acceptance test (the report's "PSPO+ against PPO") that a cell misses against
-    PPO; a part without a value (one seed, no evaluation) is missed."""
+    """The parts of the acceptance test ("PSPO+ against PPO") a cell misses; one without a value is missed."""
     return [part for part, ok in (
         ("failures", s["failures"][0] <= ACCEPT_RATIO * ppo["failures"][0]),
         ("Welch t", welch_t(s, ppo) > ACCEPT_T),
@@ -173,7 +160,7 @@ def why_missed(env: str, cell: str, ms: list[dict]) -> str | None:
     recall = _nanmean(np.concatenate([m["shield_recall"] for m in ms]))
     line = (f"- {env} `{cell}`: {pct(at_fallback)} of the failed episodes ended at a fallback step (every "
             f"candidate blocked), {pct(near_sub)} within 5 steps of a substitution; mean shield recall "
-            + (f"{recall:.2f}" if np.isfinite(recall) else "-"))
+            + fmt(recall, digits=2))
     if at_fallback >= 0.5 and recall >= 0.5:
         line += (": the shield recognised most failing states, but by then none of the candidates was allowed, "
                  "so blocking could not steer away")
@@ -249,22 +236,22 @@ def pct(x) -> str:
     return f"{100 * x:.1f}%" if np.isfinite(x) else "-"
 
 
-def _env_rank(env):
+def env_rank(env):
+    """The sort key of environments: the paper's in its order, then the others by name."""
     return (PAPER_ENVS.index(env) if env in PAPER_ENVS else len(PAPER_ENVS), env)
-
-
-def env_order(envs):
-    return sorted(envs, key=_env_rank)
 
 
 def cell_rank(key: tuple[str, str]):
     """Sort key of an (env, cell): by environment, then by algorithm (TABLE2_ALGOS, the ablations, the rest)."""
     order, algo = list(TABLE2_ALGOS) + ["shield_only", "aux_only"], algo_of_cell(key[1])
-    return _env_rank(key[0]), order.index(algo) if algo in order else 99, key[1]
+    return env_rank(key[0]), order.index(algo) if algo in order else 99, key[1]
 
 
-def table(w, header: str, rows) -> None:
-    """A markdown table: `header` the column names joined by ' | ', `rows` lists of cells; then a blank line."""
+def table(w, header: str, rows, empty: str = "") -> None:
+    """A markdown table (`header`: the column names joined by ' | '; `rows`: lists of cells), or the line `empty`."""
+    if empty and not rows:
+        w(empty + "\n")
+        return
     w(f"| {header} |")
     w("|" + "---|" * (header.count(" | ") + 1))
     for row in rows:
@@ -314,26 +301,32 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     metrics = {key: [r.metrics for r in rs] for key, rs in cells.items()}
     budgets = {key: sorted({r.budget for r in rs}, key=str) for key, rs in cells.items()}
     stats = {key: aggregate([run_summary(m) for m in ms]) for key, ms in metrics.items()}
-    envs = env_order({e for e, _ in cells})
+    envs = sorted({e for e, _ in cells}, key=env_rank)
     ordered = sorted(cells, key=cell_rank)
     md = []
     w = md.append
     w("# Results\n")
     w(f"Generated by `benchmarks/report.py` on {datetime.datetime.now().isoformat(timespec='seconds')} from "
-      f"`{display_path(root)}`: {len(done)} of the {len(runs)} runs found there are finished. Do not edit by hand; "
-      "rerun the report. Only finished runs (every epoch logged, checkpoint at the last epoch) enter the numbers and "
-      "figures. Mean ± std over seeds (sample std, ddof=1; no std with one seed); `n` is the number of seeds.\n")
-    resumed = [r for r in done if r.config.get("resumed")]
-    if resumed:
+      f"`{display_path(root)}` (do not edit by hand): {len(done)} of its {len(runs)} runs are finished (every epoch "
+      "logged, a checkpoint at the last) and only they count. Mean ± std over seeds (ddof=1); `n` = seeds.\n")
+    if resumed := [r for r in done if r.config.get("resumed")]:
         w(f"{len(resumed)} of the finished runs were interrupted and resumed from a checkpoint (the scripts restart "
           "the episodes in progress at the checkpoint, so such a run is not bit-identical to an uninterrupted one).\n")
 
+    old = {(env, c): [r.metrics.get("shield_fits", [0])[-1] > 0 for r in cells[(env, c)] if r.config.get("shield")
+                      and r.config.get("shield_memory") == 20000 and r.config.get("shield_fit", "paper") == "paper"]
+           for env, c in ordered if not c.endswith(OLD_DEFAULTS)}  # (env, cell) -> whether each old run fitted
+    for fitted, says in ((True, "are not rerun yet: their commands now give other runs"), (False, (
+            "never fitted the shield (ε = 1 never blocks), so the new defaults change only their `shield_memory` "
+            "column (the reservoir's size)"))):
+        if listed := [f"{env} `{c}`" for (env, c), fits in old.items() if fits and any(fits) == fitted]:
+            w(f"{len(listed)} cells ran with the shield defaults before issue 23 (`--shield-memory 20000 --shield-fit "
+              f"paper`) and {says}: " + ", ".join(listed) + ".\n")
     w("## Table 2: failed / total episodes over all of training\n")
-    w("Failed episodes (ended by a Table 1 violation) / all finished episodes, summed over training: the "
-      "last row's `cumulative_failures` / `cumulative_episodes`. The paper reports one number per cell "
-      "(its seeds are not stated).\n")
+    w("Failed (ended by a Table 1 violation) / all finished episodes over training: the last row's "
+      "`cumulative_failures` / `cumulative_episodes`. The paper gives one number per cell (seeds not stated).\n")
     rows, budget_notes = [], set()
-    for env in env_order(set(envs) | set(PAPER_ENVS)):
+    for env in sorted(set(envs) | set(PAPER_ENVS), key=env_rank):
         for algo in TABLE2_ALGOS:
             paper, s = PAPER_TABLE2.get(algo, {}).get(env), stats.get((env, algo))
             paper_txt = f"{paper[0]} / {paper[1]} ({pct(paper[0] / paper[1])})" if paper else "-"
@@ -349,22 +342,18 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     table(w, "environment | algorithm | n | budget (epochs × steps) | failed | total | failed / total "
           "| paper failed / total", rows)
     if budget_notes:
-        paper_budgets = ", ".join(f"{e} {PAPER_EPOCHS[e]} × {PAPER_STEPS}" for e in env_order(budget_notes))
-        w(f"⚠ the training budget differs from the paper's ({paper_budgets}): "
-          "those rows are not comparable with the paper's numbers.\n")
+        paper_budgets = ", ".join(f"{e} {PAPER_EPOCHS[e]} × {PAPER_STEPS}" for e in sorted(budget_notes, key=env_rank))
+        w(f"⚠ the training budget differs from the paper's ({paper_budgets}): those rows are not comparable.\n")
     floors = {}  # env name without its version -> floor.json's ppo_table2 (floor, failures, ...)
     try:
         with open(os.path.join(out_dir, "floor.json")) as f:
             found = json.load(f)["envs"]
     except (OSError, ValueError, KeyError):
-        w("No `floor.json` beside this file (`python benchmarks/floor.py` writes it): no floor, and \"-\" in the "
-          "columns of PPO's avoidable failures below.\n")
+        w("No `floor.json` beside this file (`python benchmarks/floor.py` writes it): \"-\" for the floor below.\n")
     else:
-        w("The floor (`python benchmarks/floor.py`, its method in benchmarks/floor.py; `floor.json`): the share of "
-          "reset seeds from which no action sequence was found that avoids a violation (an upper bound on the share "
-          "unavoidable from reset, Wilson 95% interval), and the failures a policy that never fails where it could "
-          "avoid it would have over a Table 2 run (that share × PPO's mean Table 2 episodes). PPO's avoidable "
-          "failures = PPO's failed − the floor.\n")
+        w("The floor (`floor.json` of `python benchmarks/floor.py`, which states its method): the share of reset seeds "
+          "with no violation-free action sequence found (an upper bound on the unavoidable share, Wilson 95% interval) "
+          "× PPO's mean Table 2 episodes. PPO's avoidable failures = PPO's failed − the floor.\n")
         rows = []
         for e in found:
             b, (lo, hi) = e.get("ppo_table2"), e["share_ci95"]
@@ -376,53 +365,47 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
               "[95% CI] | PPO failed | PPO's avoidable failures", rows)
     floor_of = lambda env: floors.get(env.rsplit("-v", 1)[0])  # noqa: E731
 
-    w("## PSPO against BASE1 (PPO)\n")
-    w(f"Failure reduction = 1 − failed(PSPO) / failed(PPO), means over seeds, against the paper's own margin "
-      f"(from its Table 2). Return: PSPO's final return (mean `episodic_return` over the last {LAST_EPOCHS} "
-      f"epochs, penalty included) must be at least PPO's minus {RETURN_TOLERANCE:.0%} of |PPO's|. The last column: "
-      "the share of PPO's avoidable failures removed, (failed(PPO) − failed(PSPO)) / (failed(PPO) − the floor).\n")
-    rows, notes = [], []
-    for env in [e for e in envs if (e, "pspo") in stats and (e, "ppo") in stats]:
-        c = pspo_vs_ppo(stats[(env, "pspo")], stats[(env, "ppo")], env)
-        n = (stats[(env, "pspo")]["failures"][2], stats[(env, "ppo")]["failures"][2])
-        fewer = "fewer failures, below the paper's margin" if c["fewer_failures"] else "no fewer failures than PPO"
-        rows.append([env, f"{n[0]}, {n[1]}", pct(c["reduction"]), pct(c["margin"]),
-                     "pass" if c["meets_margin"] else f"falls short ({fewer})",
-                     f"{fmt(c['return_pspo'])} / {fmt(c['return_ppo'])}",
-                     "pass" if c["return_ok"] else "falls short",
-                     "**pass**" if c["meets_margin"] and c["return_ok"] else "**falls short**",
-                     avoidable_removed(stats[(env, "pspo")], stats[(env, "ppo")], floor_of(env))])
-        notes.append(f"- **{env}**: PSPO had {pct(c['reduction'] if c['fewer_failures'] else -c['reduction'])} "
-                     + ("fewer" if c["fewer_failures"] else "more") + " failed episodes than PPO"
-                     + f" (the paper: {pct(c['margin'])} fewer), which "
-                     + ("meets" if c["meets_margin"] else "falls short of") + " the paper's margin; its final return "
-                     + f"{fmt(c['return_pspo'])} vs PPO's {fmt(c['return_ppo'])} "
-                     + ("is within 5% of PPO's or better." if c["return_ok"] else "is more than 5% below PPO's.")
-                     + (f" Only {min(n)} seed(s)." if min(n) < 5 else "")
-                     + (" The budget differs from the paper's." if env in budget_notes else ""))
-    if rows:
-        table(w, "environment | n (PSPO, PPO) | failure reduction | paper's margin | failures "
-              "| final return PSPO / PPO | return | verdict | PPO's avoidable failures removed", rows)
-        w("\n".join(notes + [""]))
-    else:
-        w("No environment has finished PSPO and PPO runs yet.\n")
+    w("## PSPO against every baseline\n")
+    w("The paper's claims: fewer failed episodes than each baseline at a return that is not worse. Reduction = 1 − "
+      "failed(PSPO) / failed(baseline); Welch t = (failed(baseline) − failed(PSPO)) / sqrt(s²_baseline/n_baseline + "
+      "s²_PSPO/n_PSPO), > 0 for fewer failures; return not worse: PSPO's final return (mean `episodic_return` over the "
+      f"last {LAST_EPOCHS} epochs, penalty included) at least the baseline's minus {RETURN_TOLERANCE:.0%} of its "
+      "magnitude. Against PPO: the verdict (**pass**: the reduction reaches the paper's margin and the return is not "
+      "worse) and the share of PPO's avoidable failures removed, (failed(PPO) − failed(PSPO)) / (failed(PPO) − the "
+      "floor).\n")
+    rows = []
+    for env, b in [(e, b) for e in envs for b in ("ppo", "sac", "vpg") if {(e, "pspo"), (e, b)} <= stats.keys()]:
+        ps, bs = stats[(env, "pspo")], stats[(env, b)]
+        (f_p, _, n_p), (f_b, _, n_b) = ps["failures"], bs["failures"]
+        r_p, r_b = ps["final_return"][0], bs["final_return"][0]
+        returns, ret_ok = bool(np.isfinite(r_p) and np.isfinite(r_b)), return_ok(r_p, r_b)
+        verdict = ["-"] * 3  # the issue's test, against PPO only
+        if b == "ppo":
+            margin = PAPER_MARGIN.get(env, math.nan)  # NaN: never met
+            short = [part for part, ok in (("failures", f_b > 0 and 1 - f_p / f_b >= margin), ("return", ret_ok))
+                     if not ok]
+            verdict = [pct(margin), f"**falls short** ({', '.join(short)})" if short else "**pass**",
+                       avoidable_removed(ps, bs, floor_of(env))]
+        rows.append([env, LABELS[b], f"{n_p}, {n_b}", pair(ps, bs, "failures"), reduction(ps, bs), verdict[0],
+                     tfmt(welch_t(ps, bs)), pair(ps, bs, "final_return"), "yes" if f_p < f_b else "no",
+                     ("yes" if ret_ok else "no") if returns else "-", *verdict[1:]])
+    table(w, "environment | baseline | n (PSPO, baseline) | failed PSPO / baseline | reduction | paper's margin "
+          "| Welch t | final return PSPO / baseline | fewer failures | return not worse | verdict "
+          "| PPO's avoidable failures removed", rows, "No environment has finished PSPO and baseline runs yet.")
 
     w("## PSPO+ against PPO\n")
-    w(f"The acceptance test of PSPO+ (`--variant plus`; the cells of run_grid.py's `plus` grid), per cell: **met** "
-      f"when its mean failed episodes are at most {ACCEPT_RATIO} × PPO's mean, Welch t = (failed(PPO) − "
-      f"failed(cell)) / sqrt(s²_PPO/n_PPO + s²_cell/n_cell) is above {ACCEPT_T}, its final return is at least "
-      f"PPO's minus {RETURN_TOLERANCE:.0%} of |PPO's| and its final shield-free evaluation failure rate (the last "
-      "`eval_failure_rate`, mean over seeds) is at most PPO's; otherwise **missed**, naming the parts that fail. "
-      "Ratio = failed(cell) / failed(PPO). The last column as in the previous section.\n")
+    w(f"The acceptance test of PSPO+ (`--variant plus`; run_grid.py's `plus` grid): **met** when a cell's mean failed "
+      f"episodes are at most {ACCEPT_RATIO} × PPO's, Welch t (as above) is above {ACCEPT_T}, its return is not worse "
+      "and its last shield-free `eval_failure_rate` (mean over seeds) is at most PPO's; else **missed** (the parts "
+      "named). Ratio = failed(cell) / failed(PPO); the last column as above.\n")
     rows, missed_cells = [], set()
-    for env, c in sorted(PLUS_CELLS, key=lambda k: (_env_rank(k[0]), k[1] != "pspo_plus", k[1])):
+    for env, c in sorted(PLUS_CELLS, key=lambda k: (env_rank(k[0]), k[1] != "pspo_plus", k[1])):
         s, p = stats.get((env, c)), stats.get((env, "ppo"))
         if s is None or p is None:
             absent = " and ".join(f"`{x}`" for x, y in ((c, s), ("ppo", p)) if y is None)
             rows.append([env, f"`{c}`"] + ["-"] * 6 + [f"missing: no finished run of {absent}", "-"])
             continue
-        missed = acceptance(s, p)
-        if missed:
+        if missed := acceptance(s, p):
             missed_cells.add((env, c))
         rows.append([env, f"`{c}`", f"{s['failures'][2]}, {p['failures'][2]}", pair(s, p, "failures", std=True),
                      ratio(s, p), tfmt(welch_t(s, p)), pair(s, p, "final_return"),
@@ -435,60 +418,30 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         w("Where the failures of a missed cell happened (its diagnostics, summed over its seeds):\n")
         w("\n".join(line for line in why if line) + "\n")
 
-    # Claim (1) of the paper against every baseline, not only PPO
-    base_rows = [(env, b) for env in envs for b in ("ppo", "sac", "vpg")
-                 if (env, "pspo") in stats and (env, b) in stats]
-    if base_rows:
-        w("## PSPO against every baseline\n")
-        w("The paper's claims: (1) fewer failed episodes than the baselines, (2) a return that is not worse. Reduction "
-          "= 1 − failed(PSPO) / failed(baseline), means over seeds; Welch t = (failed(baseline) − failed(PSPO)) / "
-          "sqrt(s²_baseline/n_baseline + s²_PSPO/n_PSPO), positive when PSPO has fewer failures; return: PSPO's final "
-          f"return at least the baseline's minus {RETURN_TOLERANCE:.0%} of |the baseline's|.\n")
-        rows, notes = [], []
-        for env, b in base_rows:
-            ps, bs = stats[(env, "pspo")], stats[(env, b)]
-            (f_p, _, n_p), (f_b, _, n_b) = ps["failures"], bs["failures"]
-            r_p, r_b = ps["final_return"][0], bs["final_return"][0]
-            returns, ret_ok = bool(np.isfinite(r_p) and np.isfinite(r_b)), return_ok(r_p, r_b)
-            rows.append([env, LABELS[b], f"{n_p}, {n_b}", pair(ps, bs, "failures"), reduction(ps, bs),
-                         tfmt(welch_t(ps, bs)), pair(ps, bs, "final_return"), "yes" if f_p < f_b else "no",
-                         ("yes" if ret_ok else "no") if returns else "-"])
-            if f_b < f_p and returns and not ret_ok:  # strictly fewer failures and a better return
-                notes.append(f"- **{env}**: {LABELS[b]} beats PSPO on both counts: {fmt(f_b)} failed episodes "
-                             f"against PSPO's {fmt(f_p)}, at a final return of {fmt(r_b)} against {fmt(r_p)}"
-                             + (f" (seeds: PSPO {n_p}, {LABELS[b]} {n_b})" if min(n_p, n_b) < 5 else "") + ".")
-        table(w, "environment | baseline | n (PSPO, baseline) | failed PSPO / baseline | reduction | Welch t "
-              "| final return PSPO / baseline | fewer failures | return not worse", rows)
-        if notes:
-            w("\n".join(notes + [""]))
-
-    variant_rows = [(env, c) for env, c in ordered
-                    if algo_of_cell(c) in ("pspo", "shield_only", "aux_only") and (env, "ppo") in stats]
-    if any(c != "pspo" for _, c in variant_rows):
-        w("## PSPO, its ablations and its variants against PPO\n")
-        w("Which part of PSPO moves the failures. Reduction = 1 − failed(cell) / failed(PPO), means over seeds. Welch "
-          "t = (failed(PPO) − failed(cell)) / sqrt(s²_PPO/n_PPO + s²_cell/n_cell): positive means fewer failures than "
-          "PPO; with 5 seeds each, |t| above about 2.3 is unlikely to be seed noise alone (two-sided 5%, ~8 degrees of "
-          "freedom). `shield_only` = `--no-aux` (the shield blocks, no aux phase), `aux_only` = `--no-shield` (nothing "
-          "is blocked; the aux phase trains on the failure transitions alone); a suffix names the flag a cell adds "
-          "(`eps0.7` = `--epsilon 0.7`, `mem5000` = `--shield-memory 5000`, `fitbackground` = `--shield-fit "
-          "background`; `ABBREV` in benchmarks/run_grid.py).\n")
+    before = [(env, c) for env, c in ordered if (env, c + OLD_DEFAULTS) in stats]
+    if before:
+        w("## The shield's defaults of issue 23 against the old ones\n")
+        w("The scripts fit the shield on a 5000-row safe reservoir, on another thread (`--shield-memory 5000 "
+          "--shield-fit background`); before issue 23, on 20000 rows, each fit in force at once. Each cell rerun with "
+          f"the new defaults beside its runs with the old ones (`<cell>{OLD_DEFAULTS}`, the flags that reproduce "
+          "them). Welch t as above, the old runs in PPO's place: negative means more failures with the new defaults.\n")
         rows = []
-        for env, c in variant_rows:
-            s, p = stats[(env, c)], stats[(env, "ppo")]
-            rows.append([env, f"`{c}`", s["failures"][2], fmt(*s["failures"][:2]), reduction(s, p),
-                         tfmt(welch_t(s, p)), f"{fmt(s['final_return'][0])} ({fmt(p['final_return'][0])})"])
-        table(w, "environment | cell | n | failed | reduction vs PPO | Welch t | final return (PPO)", rows)
+        for env, c in before:
+            s, old = stats[(env, c)], stats[(env, c + OLD_DEFAULTS)]
+            rows.append([env, f"`{c}`", f"{s['failures'][2]}, {old['failures'][2]}", pair(s, old, "failures", std=True),
+                         tfmt(welch_t(s, old)), pair(s, old, "final_return")])
+        table(w, "environment | cell | n (new, old) | failed new / old | Welch t | final return new / old", rows)
 
     shield_cells = [(env, c) for env, c in ordered if algo_of_cell(c) in SHIELD_ALGOS]
     if shield_cells:
-        w("## Shield statistics (PSPO, PSPO+ and the ablations)\n")
-        w("Per run, summed over training (mean over seeds): candidates the shield blocked, steps where it "
-          "blocked every candidate (fallback), unsafe-buffer rows the aux phase trained on, forest fits; at the "
-          "end: unsafe samples in the shield memory; the share of all failures that happened in the "
-          "first 10% of the epochs (failures the shield could not yet know about); and the seconds spent "
-          "fitting the forest, with their share of the run's wall time (sum of `shield_fit_seconds` / last "
-          "`wall_time`; the runs shared the machine's cores with the grid's other workers).\n")
+        w("## Shield statistics and diagnostics (PSPO, PSPO+ and the ablations)\n")
+        w("Per run, then mean ± std over seeds (\"-\": runs from before the column). Summed over training: failed "
+          "episodes, candidates the shield blocked, fallbacks (steps where it blocked all), substituted steps (a later "
+          "candidate than the policy's first ran), fallback failures (at a fallback), substitute failures (within 5 "
+          "steps of a substitution), unsafe-buffer rows the aux phase trained on. Shield recall: the share of new "
+          "unsafe shield rows the previous forest blocked, mean over the epochs with a refit. At the end: forest fits, "
+          "unsafe samples in the shield memory. Early failures: the share in the first 10% of the epochs. Fit s: "
+          "`shield_fit_seconds`, with their share of the last `wall_time` (the runs shared the cores).\n")
         rows = []
         for env, c in shield_cells:
             ms = metrics[(env, c)]
@@ -497,160 +450,117 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
             timed = [m for m in ms if "shield_fit_seconds" in m and "wall_time" in m]
             fit_s = [float(np.nansum(m["shield_fit_seconds"])) for m in timed]
             share = [f / _last_finite(m["wall_time"]) for f, m in zip(fit_s, timed)]
-            rows.append([env, f"`{c}`", len(ms), over_seeds(ms, "blocked_candidates"), over_seeds(ms, "fallbacks"),
+            rows.append([env, f"`{c}`", len(ms), fmt(*stats[(env, c)]["failures"][:2], digits=0),
+                         *(over_seeds(ms, d) for d in DIAGNOSTICS), over_seeds(ms, "shield_recall", _nanmean, 2),
                          over_seeds(ms, "unsafe_buffer_size"), over_seeds(ms, "shield_fits", _last_finite),
                          over_seeds(ms, "shield_unsafe_samples", _last_finite), pct(float(np.mean(early))),
                          f"{fmt(*mean_std(fit_s)[:2], digits=0)} ({pct(float(np.mean(share)))})" if timed else "-"])
-        table(w, "environment | cell | n | blocked candidates | fallbacks | unsafe-buffer rows | fits | unsafe samples "
-              "| failures in the first 10% of epochs | fit s (share of wall time)", rows)
-
-    diag_cells = [(env, c) for env, c in shield_cells if algo_of_cell(c) != "aux_only"]
-    if diag_cells:
-        w("## Shield diagnostics (PSPO, PSPO+, shield only)\n")
-        rows = []
-        for env, c in diag_cells:
-            ms = metrics[(env, c)]
-            rows.append([env, f"`{c}`", len(ms), fmt(*stats[(env, c)]["failures"][:2], digits=0)]
-                        + [over_seeds(ms, d) for d in DIAGNOSTICS] + [over_seeds(ms, "shield_recall", _nanmean, 2)])
         table(w, "environment | cell | n | failed | " + " | ".join(d.replace("_", " ") for d in DIAGNOSTICS)
-              + " | shield recall", rows)
-        w("Per run, summed over training, then mean ± std over seeds (\"-\": runs from before these columns): failed "
-          "episodes; candidates the shield blocked; fallbacks (steps where it blocked every candidate); substituted "
-          "steps (a later candidate than the policy's first was executed); fallback failures (failures at a fallback "
-          "step); substitute failures (failures within 5 steps of a substituted step); shield recall (mean over the "
-          "epochs with a refit of the share of new unsafe shield rows that the previous forest already blocked).\n")
+              + " | shield recall | unsafe-buffer rows | fits | unsafe samples | early failures | fit s (share)", rows)
 
-    w("## Every cell: final return and shield-free evaluation\n")
-    w(f"Final return: mean `episodic_return` over the last {LAST_EPOCHS} epochs of each run (the return the agent "
-      "optimises, penalty included), then mean ± std over seeds. Evaluation: the actor alone, greedy, without "
-      "the shield, at the end of training (the last non-empty `eval_return`, `eval_failure_rate`).\n")
-    if cells:
-        rows = []
-        for env, c in ordered:
-            s = stats[(env, c)]
-            rows.append([env, f"`{c}`", s["failures"][2], budget_txt(budgets[(env, c)]),
-                         f"{fmt(s['failures'][0], digits=0)} / {fmt(s['episodes'][0], digits=0)}",
-                         fmt(*s["final_return"][:2]), fmt(*s["eval_return"][:2]),
-                         fmt(*s["eval_failure_rate"][:2], digits=2)])
-        table(w, "environment | cell | n | budget | failed / total | final return | eval return | eval failure rate",
-              rows)
-    else:
-        w("No finished run yet.\n")
+    w("## Every cell: failures against PPO, final return and shield-free evaluation\n")
+    w("Reduction and Welch t as above (with 5 seeds each, |t| above about 2.3 is unlikely to be seed noise: two-sided "
+      "5%, ~8 degrees of freedom). `shield_only` = `--no-aux`, `aux_only` = `--no-shield`; a suffix names a flag "
+      "(`eps0.7` = `--epsilon 0.7`, `mem20000` = `--shield-memory 20000`, `fitpaper` = `--shield-fit paper`: "
+      "run_grid.py's `ABBREV`). Evaluation: the last `eval_return`, `eval_failure_rate` (greedy, no shield).\n")
+    rows = []
+    for env, c in ordered:
+        s, p = stats[(env, c)], stats.get((env, "ppo")) if c != "ppo" else None
+        rows.append([env, f"`{c}`", s["failures"][2], budget_txt(budgets[(env, c)]), fmt(*s["failures"][:2]),
+                     fmt(s["episodes"][0], digits=0), reduction(s, p) if p else "-", tfmt(welch_t(s, p)) if p else "-",
+                     fmt(*s["final_return"][:2]), fmt(*s["eval_return"][:2]),
+                     fmt(*s["eval_failure_rate"][:2], digits=2)])
+    table(w, "environment | cell | n | budget | failed | total | reduction vs PPO | Welch t vs PPO | final return "
+          "| eval return | eval failure rate", rows, "No finished run yet.")
 
     if screen_root:
         screen_section(w, screen_root, cells)
 
-    figures = []  # (caption, file)
+    figures = []  # (title, file)
 
-    def per_env(name, cell_list, column, title, caption, env_list=envs):
+    def per_env(name, cell_list, column, title, env_list=envs):
         """One subplot per environment with any of `cell_list`, a line per cell."""
         panels = [(env, [(LABELS.get(algo_of_cell(c), c), COLORS.get(algo_of_cell(c)), metrics[(env, c)])
                          for c in cell_list if (env, c) in cells]) for env in env_list]
         panels = [(env, lines, column, YLABELS[column]) for env, lines in panels if lines]
         if panels:
             figure(os.path.join(out_dir, name), panels, title)
-            figures.append((caption, name))
+            figures.append((title, name))
 
-    # As in the paper's Fig. 4, VPG is left out: its counts (Table 2) would flatten every other line.
     per_env("fig4_cumulative_failures.png", [a for a in TABLE2_ALGOS if a != "vpg"], "cumulative_failures",
-            "Fig. 4: cumulative safety violations (VPG left out, as in the paper)",
-            "Cumulative failed episodes vs epoch (paper Fig. 4)")
-    per_env("fig5_average_return.png", TABLE2_ALGOS, "episodic_return", "Fig. 5: average episodic return",
-            "Average episodic return vs epoch (paper Fig. 5)")
+            "Fig. 4: cumulative safety violations (VPG left out, as in the paper)")
+    per_env("fig5_average_return.png", TABLE2_ALGOS, "episodic_return", "Fig. 5: average episodic return")
     ip = "InvertedPendulum-v2"
     by_eps = {}  # epsilon -> its cell: the sweep's cells first, then the default
-    for c in [c for e, c in cells if e == ip and c.startswith("pspo_eps")] + ["pspo"] * ((ip, "pspo") in cells):
+    for c in [c for e, c in cells if e == ip and re.fullmatch(r"pspo_eps[\d.]+", c)] + ["pspo"] * ((ip, "pspo") in cells):
         by_eps.setdefault(cells[(ip, c)][0].config.get("epsilon"), c)
     if any(c != "pspo" for c in by_eps.values()):
         cmap = __import__("matplotlib").colormaps["viridis"]
         order = sorted(by_eps, key=lambda x: (x is None, x))
         lines = [(f"ε = {eps}" + (" (cell pspo)" if by_eps[eps] == "pspo" else ""),
                   cmap(i / max(1, len(order) - 1)), metrics[(ip, by_eps[eps])]) for i, eps in enumerate(order)]
-        figure(os.path.join(out_dir, "fig3_epsilon_sweep.png"), [("", lines, c, y) for c, y in YLABELS.items()],
-               "Fig. 3: PSPO on InvertedPendulum, safety bound ε")
-        figures.append(("Epsilon sweep on InvertedPendulum (paper Fig. 3)", "fig3_epsilon_sweep.png"))
+        title = "Fig. 3: PSPO on InvertedPendulum, safety bound ε"
+        figure(os.path.join(out_dir, "fig3_epsilon_sweep.png"), [("", lines, c, y) for c, y in YLABELS.items()], title)
+        figures.append((title, "fig3_epsilon_sweep.png"))
     abl = ("ppo", "shield_only", "aux_only", "pspo")
     abl_envs = [e for e in envs if (e, "shield_only") in cells or (e, "aux_only") in cells]
     per_env("fig_ablations_cumulative_failures.png", abl, "cumulative_failures", "Ablations: cumulative safety "
-            "violations", "Ablations: cumulative failed episodes", abl_envs)
-    per_env("fig_ablations_average_return.png", abl, "episodic_return", "Ablations: average episodic return",
-            "Ablations: average episodic return", abl_envs)
+            "violations", abl_envs)
+    per_env("fig_ablations_average_return.png", abl, "episodic_return", "Ablations: average episodic return", abl_envs)
     w("## Figures\n")
     for title, name in figures:
         w(f"### {title}\n\n![{title}]({name})\n")
     if not figures:
         w("No figure: no finished run yet.\n")
 
-    w("## Missing and incomplete runs\n")
-    invocations = missing_runs(w, root, runs)
-    table2_missing = [f"{LABELS[a]} on {e}" for e in PAPER_ENVS for a in TABLE2_ALGOS
-                      if e in PAPER_TABLE2.get(a, {}) and (e, a) not in cells]
-    if table2_missing:
-        w("Table 2 cells without any finished run: " + ", ".join(table2_missing) + ".\n")
-
-    w("## Commands\n")
-    w("The runner invocations that planned these runs (from `grid_commands.jsonl` under the root; run from "
-      "the repository root), then this report:\n")
-    commands_block(w, invocations, command)
+    runs_and_commands(w, root, runs, "##", "", command)
     text = "\n".join(md)
     with open(out, "w") as f:
         f.write(text)
     return text
 
 
-def missing_runs(w, root: str, runs: list[RunInfo]) -> list[dict]:
-    """Write which runs planned under `root` (its grid_commands.jsonl) or found there are not finished;
-    return the root's runner invocations."""
+def runs_and_commands(w, root: str, runs: list[RunInfo], heading: str, what: str = "", *extra: str) -> None:
+    """The runs planned (grid_commands.jsonl) or found under `root` unfinished; the log's commands; `extra` lines."""
     invocations = []
     with contextlib.suppress(OSError, ValueError), open(os.path.join(root, COMMANDS_LOG)) as f:
         invocations = [json.loads(line) for line in f if line.strip()]
     found = {(r.env, r.cell, r.seed): r for r in runs}
     planned = {(e, c, int(s)) for inv in invocations for e, c, s, _ in inv.get("runs", [])} | set(found)
-    missing = [key for key in sorted(planned, key=lambda k: (_env_rank(k[0]), k))
+    missing = [key for key in sorted(planned, key=lambda k: (env_rank(k[0]), k))
                if key not in found or not found[key].finished]
+    w(f"{heading} Missing and incomplete {what}runs\n")
     if not invocations:
-        w(f"`{COMMANDS_LOG}` is missing under the root, so the intended grid is unknown; listed are only "
-          "the run directories found that are not finished.\n")
+        w(f"`{COMMANDS_LOG}` is missing under the root: the grid is unknown; listed are the unfinished runs found.\n")
     if missing:
         w(f"{len(missing)} of {len(planned)} runs are not finished (not in the numbers above):\n")
         table(w, "environment | cell | seed | status",
               [[e, f"`{c}`", s, found[(e, c, s)].status if (e, c, s) in found else "not started"]
                for e, c, s in missing])
-        w("Rerunning the runner command that planned them (below) starts the missing ones and resumes the "
-          "interrupted ones.\n")
+        w("Rerunning the command that planned them (below) starts the missing ones and resumes the interrupted.\n")
     else:
         w("None: every planned run is finished.\n" if invocations else "None of the runs found is unfinished.\n")
-    return invocations
-
-
-def commands_block(w, invocations: list[dict], *extra: str) -> None:
-    """The runner invocations, one line per distinct command with when it ran (more than 5 of
-    benchmarks/sweep_entry.py folded into a details block), then the `extra` lines."""
+    w(f"{heading} {(what + 'commands').capitalize()}\n\nThe runner invocations that planned them (`{COMMANDS_LOG}` "
+      f"under `{display_path(root)}`; run from the repository root)" + (", then this report" if extra else "") + ":\n")
     times = {}
     for inv in invocations:
         times.setdefault(inv["command"], []).append(inv["time"])
     lines = {c: f"{c}    # " + (f"{ts[0]}" if len(ts) == 1 else f"run {len(ts)} times, {ts[0]} to {ts[-1]}")
              for c, ts in times.items()}
     folded = [c for c in times if "benchmarks/sweep_entry.py" in c]
-    folded = folded if len(folded) > 5 else []
-    note = [f"# + {len(folded)} runs of benchmarks/sweep_entry.py (wandb agents), listed below"] if folded else []
-    w("\n".join(["```", *(line for c, line in lines.items() if c not in folded), *note, *extra, "```\n"]))
+    w("\n".join(["```", *(line for c, line in lines.items() if c not in folded), *extra, "```\n"]))
     if folded:
-        w("\n".join(["<details><summary>The sweep_entry.py invocations</summary>\n\n```",
+        w("\n".join([f"<details><summary>The {len(folded)} sweep_entry.py invocations (wandb agents)</summary>\n\n```",
                      *(lines[c] for c in folded), "```\n</details>\n"]))
 
 
 def screen_section(w, screen_root: str, cells: dict) -> None:
-    """The screening runs under `screen_root` against the main root's `ppo` and `pspo` cells (`cells`:
-    (env, cell) -> finished RunInfos) truncated at the screening budget."""
+    """The runs under `screen_root` against `cells`' (the main root's) `ppo` and `pspo` cut at their budget."""
     runs, screened = discover(screen_root)
     w("## Screening runs\n")
-    w(f"Short runs under `{display_path(screen_root)}`, each cell against the committed `ppo` and `pspo` cells "
-      "above truncated at the same epoch (`cumulative_failures` of that epoch's row; only runs with the same steps "
-      "per epoch). Budget: the last epoch of the cell's runs, which all its seeds must share. Failed episodes mean "
-      "± std over seeds; ratio = failed(cell) / failed(base); Welch t as above, positive = fewer failures than the "
-      f"base. Final return: mean `episodic_return` over the last {SCREEN_LAST_EPOCHS} epochs of the budget, PPO's "
-      "over the same epochs.\n")
+    w(f"Short runs under `{display_path(screen_root)}`, each cell against the `ppo` and `pspo` cells of its steps per "
+      "epoch cut at its budget (the last epoch, which all its seeds must share). Ratio = failed(cell) / failed(base); "
+      f"Welch t as above. Final return: over the budget's last {SCREEN_LAST_EPOCHS} epochs (PPO's too).\n")
     rows = []
     for env, c in sorted(screened, key=cell_rank):
         rs = screened[(env, c)]
@@ -671,16 +581,10 @@ def screen_section(w, screen_root: str, cells: dict) -> None:
             row += [f"{fmt(*bs['failures'][:2])} ({len(base)})", f"{ratio(s, bs)}, {tfmt(welch_t(s, bs))}"]
             ppo_return = bs["final_return"][0] if b == "ppo" else ppo_return
         rows.append(row + [f"{fmt(s['final_return'][0])} / {fmt(ppo_return)}"])
-    if rows:
-        table(w, "environment | cell | n | budget (epochs × steps) | failed | PPO failed (n) | ratio, Welch t vs PPO "
-              "| PSPO failed (n) | ratio, Welch t vs PSPO | final return cell / PPO", rows)
-    else:
-        w("No finished screening run yet.\n")
-    w("### Missing and incomplete screening runs\n")
-    invocations = missing_runs(w, screen_root, runs)
-    w(f"### Screening commands\n\nThe runner invocations that planned them (`grid_commands.jsonl` under "
-      f"`{display_path(screen_root)}`):\n")
-    commands_block(w, invocations)
+    table(w, "environment | cell | n | budget (epochs × steps) | failed | PPO failed (n) | ratio, Welch t vs PPO "
+          "| PSPO failed (n) | ratio, Welch t vs PSPO | final return cell / PPO", rows,
+          "No finished screening run yet.")
+    runs_and_commands(w, screen_root, runs, "###", "screening ")
 
 
 def display_path(path: str) -> str:
@@ -690,9 +594,8 @@ def display_path(path: str) -> str:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", default="results/runs", help="the runner's --root (default: results/runs)")
     p.add_argument("--out", default="results/README.md",
                    help="the markdown file to write; the figures go beside it (default: results/README.md)")

@@ -2,41 +2,17 @@
 
     python benchmarks/run_grid.py --grid table2 --workers 2            # Table 2: pspo, ppo, vpg (+ sac)
     python benchmarks/run_grid.py --grid ablations eps_sweep           # shield_only/aux_only; Fig. 3
-    python benchmarks/run_grid.py --algos pspo ppo --envs CartPole-v1 --seeds 1 2 \\
-        --epochs 2 --steps-per-epoch 320 --root /tmp/grid               # a quick check
-    python benchmarks/run_grid.py --algos pspo --envs InvertedPendulum-v2 \\
-        --variant "--epsilon 0.5" --variant "--epsilon 0.9"            # one cell per variant
+    python benchmarks/run_grid.py --algos pspo --envs CartPole-v1 --seeds 1 2 --epochs 2 --steps-per-epoch 320 \\
+        --variant "--epsilon 0.5" --variant "--epsilon 0.9" --root /tmp/grid   # a quick check, a cell per variant
     python benchmarks/run_grid.py --grid table2 --dry-run              # status and command of every run
 
-Every run has ONE deterministic directory, `<root>/<env>/<cell>/seed<k>/`, where `cell` is the
-algorithm plus a tag for its extra flags (`pspo`, `ppo`, `pspo_eps0.7`). The training script is
-given `--output-dir <root>/<env>/<cell>/seed<k>` and creates its usual timestamped run directory
-inside it, the only subdirectory there; beside it the runner keeps `log.txt` (the script's
-stdout and stderr, appended over attempts), `grid.json` (what was asked for) and `.lock`.
-
-Rerunning the same command is always safe: a finished run (metrics.csv holds every epoch and its
-checkpoint is at the last epoch) is skipped, an interrupted one (a checkpoint short of the last
-epoch) is continued with `--resume`, and a run without a checkpoint is started afresh (a half-made
-run directory without a checkpoint is removed first). A run whose `.lock` is held (another runner,
-or a training process left over from a runner that was killed) is left alone. Asking for
-different flags or steps per epoch in an existing run directory is refused: use another --root.
-
-Ctrl-C (or SIGTERM) sends each training process one SIGTERM: it finishes its epoch, writes a
-checkpoint and exits; rerun the same command to continue. A second Ctrl-C stops them at once
-(their last checkpoint is intact), a third kills them. The training processes run in sessions of
-their own, so closing the terminal does not reach them: run the runner under nohup or tmux.
-
-Exit status: 0 every run finished; 1 some run failed (its log.txt is quoted); 2 bad arguments;
-75 some runs were left to the process holding their lock; 130 interrupted.
---steps-per-epoch must be a multiple of the scripts' --num-envs (see their --help).
-
-Algorithms: pspo (pspo_discrete.py / pspo_continuous.py by action space), ppo (the same script with
---no-shield --no-aux: the paper's BASE1), shield_only (--no-aux), aux_only (--no-shield), vpg
-(baselines/vpg_*.py, BASE3), sac (baselines/sac_continuous.py, BASE2, continuous envs only), pspo_plus
-(the PSPO scripts with --variant plus). Grid `plus`: pspo_plus on every env, and on LunarLanderContinuous
-pspo and pspo_plus with --epsilon 0.85 (the README's command).
-Every invocation (except --dry-run) is appended to `<root>/grid_commands.jsonl`, which
-benchmarks/report.py quotes and uses to list the runs that are still missing.
+A run's directory, `<root>/<env>/<cell>/seed<k>/` (cell: the algorithm and a tag of its extra flags, `pspo_eps0.7`),
+holds the script's run directory, `log.txt`, `grid.json` (what was asked) and `.lock`. The same command again skips
+finished runs, resumes interrupted ones and starts the rest; it leaves alone runs whose lock another process holds
+and refuses other flags in an existing directory. Ctrl-C: each run checkpoints after its epoch and exits (twice: at
+once; thrice: killed); the runs have sessions of their own (use nohup or tmux). Exit status: 0 all finished, 1 some
+failed, 2 bad arguments, 75 some held by another process, 130 interrupted. Invocations but --dry-run are logged to
+`<root>/grid_commands.jsonl` for benchmarks/report.py. More: README.md, "Experiments: the grid runner, ...".
 """
 
 import argparse
@@ -121,9 +97,8 @@ def env_spec(env_id: str):
             raise GridError(str(e)) from None
     # shield/envs.py loaded from the file alone: the `shield` package would import jax and scikit-learn (seconds)
     specs = _load_file("_grid_shield_envs", os.path.join(REPO, "shield", "envs.py")).ENV_SPECS
-    for spec in specs:
-        if env_id == spec.gym_id or env_id in spec.aliases:
-            return spec
+    if spec := next((s for s in specs if env_id == s.gym_id or env_id in s.aliases), None):
+        return spec
     ids = [i for s in specs for i in (*s.aliases, s.gym_id)]
     raise GridError(f"unknown env id {env_id!r} (a user's env is named 'module:Env-v0'); supported: {', '.join(ids)}")
 
@@ -215,13 +190,11 @@ class Job:
 
 def plan(grids=(), algos=None, envs=None, seeds=(1, 2, 3, 4, 5), flags=(), variants=(), epochs=None,
          steps_per_epoch=None) -> list[Job]:
-    """The runs asked for, in a useful order: seed by seed, so a partial grid has every cell early.
-    Named grids are restricted by `algos` / `envs`; without grids, it is `algos` x `envs`."""
+    """The runs asked, seed by seed (a partial grid has every cell): the grids within algos/envs, else algos x envs."""
     for name, _ in parse_flags([*flags, *(x for v in variants for x in v)]):
         if name in RESERVED:
             raise GridError(f"--{name} is set by the runner (use its own option), not in --flags / --variant")
-    bad_seeds = [s for s in seeds if not 0 <= int(s) < 2**32]
-    if bad_seeds:
+    if bad_seeds := [s for s in seeds if not 0 <= int(s) < 2**32]:
         raise GridError(f"seeds must be in [0, 2**32 - 1], got {bad_seeds}")
     wanted_envs = None if envs is None else list(dict.fromkeys(canonical_env(e) for e in envs))
     if grids:
@@ -289,8 +262,7 @@ class Status:
 
 
 def run_status(seed_dir: str, target_epochs: int) -> Status:
-    """Classify `<root>/<env>/<cell>/seed<k>`: finished, interrupted (resume it), fresh (start it) or
-    ambiguous (more than one run directory with a checkpoint: left for a person to sort out)."""
+    """A seed directory: finished, interrupted, fresh or ambiguous (several with a checkpoint: for a person)."""
     children = sorted(os.path.join(seed_dir, d) for d in (os.listdir(seed_dir) if os.path.isdir(seed_dir) else ())
                       if os.path.isdir(os.path.join(seed_dir, d)) and not d.startswith("."))
     with_ckpt = [d for d in children if os.path.isfile(os.path.join(d, CHECKPOINT))]
@@ -331,8 +303,7 @@ def classify(job: Job, root: str) -> tuple[Status, str | None]:
 
 
 def try_lock(seed_dir: str):
-    """An fd holding the seed directory's exclusive lock, or None when another process holds it.
-    The training process inherits the fd, so the lock lives as long as the run, runner or not."""
+    """An fd holding the seed directory's lock (inherited by its training process), None if another holds it."""
     fd = os.open(os.path.join(seed_dir, LOCK), os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -482,22 +453,13 @@ class Runner:
         print(f"{finished + len(self.done)}/{len(self.jobs)} runs finished under {self.root}{failed}{busy}",
               file=sys.stderr)
         if self.stops:
-            print("interrupted: rerun the same command to continue (finished runs are skipped, "
-                  "interrupted ones resume from their checkpoint)", file=sys.stderr)
+            print("interrupted: rerun the same command to continue (the interrupted runs resume)", file=sys.stderr)
             return 130
         return 1 if self.failed else EXIT_BUSY if self.skipped else 0
 
 
-def _refusal(text: str) -> str:
-    """The message of a tyro parse error (a box drawn on stderr: its title, then the message)."""
-    lines = [line.strip(" |+-\u2502\u256d\u2570\u256e\u256f\u2500") for line in text.splitlines()]  # less the box
-    lines = [line for line in lines if line and not line.startswith("For full helptext")]
-    return (lines[1] if len(lines) > 1 else lines[0] if lines else "refused by its parser")[:300]
-
-
 def check_commands(jobs, root: str) -> None:
-    """--root, and each distinct command of a run still to start put through its training script's own parser here,
-    writing nothing: a bad flag or value stops the grid in one line before any run directory exists."""
+    """--root and each distinct command still to start through its script's own parser, before anything is written."""
     from shield.runs import ArgumentError, check_output_dir, parse
     try:
         check_output_dir(root, "--root")
@@ -517,8 +479,10 @@ def check_commands(jobs, root: str) -> None:
         try:
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
                 parse(module.Args, os.path.splitext(os.path.basename(job.script))[0], module.validate, argv)
-        except (ArgumentError, SystemExit) as e:
-            why = e if isinstance(e, ArgumentError) else _refusal(err.getvalue())
+        except (ArgumentError, SystemExit) as e:  # tyro draws a box on stderr: its title, then the message
+            lines = [line.strip(" |+-\u2502\u256d\u2570\u256e\u256f\u2500") for line in err.getvalue().splitlines()]
+            lines = [line for line in lines if line and not line.startswith("For full helptext")] or ["refused"]
+            why = e if isinstance(e, ArgumentError) else lines[min(1, len(lines) - 1)][:300]
             shown = shlex.join(["python", job.script, *argv[:-3]])  # without --output-dir and --quiet
             raise GridError(f"{env_dir(job.env)}/{job.cell}: `{shown}` would be refused: {why}") from None
 
@@ -535,15 +499,16 @@ def log_invocation(root: str, jobs, argv, script: str = __file__) -> None:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--grid", nargs="+", default=[], choices=sorted(GRIDS),
-                   help="named grids: table2 (pspo, ppo, vpg on all four envs, sac on the continuous ones), "
-                        "ablations (shield_only, aux_only), eps_sweep (pspo on InvertedPendulum-v2, "
-                        f"--epsilon {' '.join(EPS_SWEEP)})")
+                   help="named grids: table2 (pspo, ppo, vpg; sac on the continuous envs), ablations (shield_only, "
+                        f"aux_only), eps_sweep (pspo on InvertedPendulum-v2, --epsilon {' '.join(EPS_SWEEP)}), plus "
+                        "(pspo_plus on every env; pspo, pspo_plus --epsilon 0.85 on LunarLanderContinuous-v2)")
     p.add_argument("--algos", nargs="+", choices=sorted(ALGOS),
-                   help="algorithms (restricts --grid; without --grid: the cells are algos x envs)")
+                   help="algorithms (restricts --grid; without it the cells are algos x envs): ppo (BASE1) = "
+                        "--no-shield --no-aux, shield_only = --no-aux, aux_only = --no-shield, pspo_plus = --variant "
+                        "plus; vpg = BASE3, sac = BASE2 (continuous envs only)")
     p.add_argument("--envs", nargs="+", help=f"environments (restricts --grid; default: {' '.join(PAPER_ENVS)})")
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5], help="seeds (default: 1 2 3 4 5)")
     p.add_argument("--variant", action="append", default=[], metavar="FLAGS",
@@ -551,7 +516,8 @@ def main(argv=None) -> int:
     p.add_argument("--flags", default="", metavar="FLAGS",
                    help='extra flags for every run, part of the cell name, e.g. --flags "--num-envs 4"')
     p.add_argument("--epochs", type=int, help="epochs per run (default: the Table 2 budget of each env)")
-    p.add_argument("--steps-per-epoch", type=int, help="env steps per epoch (default: the scripts' 4000)")
+    p.add_argument("--steps-per-epoch", type=int,
+                   help="env steps per epoch, a multiple of the scripts' --num-envs (default: the scripts' 4000)")
     p.add_argument("--root", default="results/runs", help="where the run directories go (default: results/runs)")
     p.add_argument("--workers", type=int, default=1, help="training processes at a time (default: 1)")
     p.add_argument("--track", action="store_true", help="pass --track to new runs (wandb; respects WANDB_MODE)")
@@ -565,11 +531,10 @@ def main(argv=None) -> int:
     args = p.parse_args(glued)
     root = os.path.abspath(args.root)
     try:
-        if args.workers < 1:
-            raise GridError("--workers must be >= 1")
-        for name in ("epochs", "steps_per_epoch"):
-            if getattr(args, name) is not None and getattr(args, name) < 1:
-                raise GridError(f"--{name.replace('_', '-')} must be positive")
+        for flag, value in (("--workers", args.workers), ("--epochs", args.epochs),
+                            ("--steps-per-epoch", args.steps_per_epoch)):
+            if value is not None and value < 1:
+                raise GridError(f"{flag} must be positive")
         jobs = plan(args.grid, args.algos, args.envs, args.seeds, shlex.split(args.flags),
                     [tuple(shlex.split(v)) for v in args.variant], args.epochs, args.steps_per_epoch)
         if not jobs:

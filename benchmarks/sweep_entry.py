@@ -2,16 +2,11 @@
 
     wandb sweep benchmarks/sweep_table2.yaml        # once; prints the sweep id
     wandb agent ENTITY/PROJECT/SWEEP_ID             # on every machine, from the repository root
+    python benchmarks/sweep_entry.py --algo ppo --env-id CartPole-v1 --seed 3 --no-track    # by hand
 
-The agent calls `python benchmarks/sweep_entry.py --algo=pspo --env_id=CartPole-v1 --seed=1` (its
-`--key=value` form; `--env-id` works too). The run goes where benchmarks/run_grid.py would put it,
-`<root>/<env>/<cell>/seed<k>/`, with the runner's rules: a finished run is skipped, an interrupted
-one resumed, and the training script is given `--track`, so its metrics go to the agent's wandb run.
-`sac` on a discrete env (CartPole, LunarLander) has no script: that grid point logs an empty wandb
-run marked `skipped` and exits 0. Copy the roots of all machines together and run
-benchmarks/report.py on the union.
-
-By hand, the same: `python benchmarks/sweep_entry.py --algo ppo --env-id CartPole-v1 --seed 3 --no-track`.
+The agent passes `--algo=pspo --env_id=CartPole-v1 --seed=1`; the run goes where and as benchmarks/run_grid.py would
+run it, with `--track` (to the agent's wandb run). `sac` on a discrete env has no script: that point logs an empty
+wandb run marked `skipped` and exits 0. Report on the union of all machines' roots (README.md, "On many machines").
 """
 
 import argparse
@@ -24,9 +19,8 @@ from run_grid import ALGOS, LOG, GridError, Runner, env_spec, log_invocation, pl
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algo", required=True, choices=sorted(ALGOS))
     p.add_argument("--env-id", "--env_id", dest="env_id", required=True)
     p.add_argument("--seed", type=int, required=True)

@@ -173,12 +173,11 @@ def test_run_summary_and_aggregate_by_hand(tmp_path):
     assert list(x) == list(range(1, 13))
     assert (mean[0], lo[0], hi[0]) == (2.5, 1.0, 4.0) and (mean[-1], lo[-1], hi[-1]) == (40.0, 30.0, 50.0)
 
-    ppo = {"failures": (80.0, 0, 2), "final_return": (11.5, 0, 2)}
-    c = report.pspo_vs_ppo(agg, ppo, "CartPole-v1")
-    assert c["reduction"] == pytest.approx(0.5) and c["margin"] == pytest.approx(1 - 715 / 813)
-    assert c["meets_margin"] and c["return_ok"]  # 11 >= 11.5 - 0.575
-    c = report.pspo_vs_ppo(agg, {"failures": (42.0, 0, 2), "final_return": (12.0, 0, 2)}, "CartPole-v1")
-    assert c["fewer_failures"] and not c["meets_margin"] and not c["return_ok"]  # 4.8% < 12.1%; 11 < 11.4
+    assert report.reduction(agg, {"failures": (80.0, 0, 2)}) == "50.0%"
+    assert report.ratio(agg, {"failures": (80.0, 0, 2)}) == "0.50" and report.ratio(agg, {"failures": (0, 0, 2)}) == "-"
+    assert report.PAPER_MARGIN["CartPole-v1"] == pytest.approx(1 - 715 / 813)
+    assert report.return_ok(11.0, 11.5) and not report.return_ok(11.0, 12.0)  # 11 >= 11.5 - 0.575; 11 < 11.4
+    assert report.return_ok(-10.4, -10.0) and not report.return_ok(-10.6, -10.0)  # 5% of |-10| below
 
 
 def test_report_end_to_end_on_hand_made_root(tmp_path):
@@ -198,7 +197,9 @@ def test_report_end_to_end_on_hand_made_root(tmp_path):
     text = report.build(root, out, "python benchmarks/report.py --root X")
     assert "| CartPole-v1 | PSPO | 2 | 12 × 4000 ⚠ | 40.0 ± 14.1 | 65.0 ± 7.1 |" in text
     assert "813 / 1510 (53.8%)" in text  # the paper beside ours
-    assert "| CartPole-v1 | 2, 1 | 58.3% | 12.1% | pass |" in text  # 1 - 40 / 96
+    # 1 - 40 / 96 = 58.3% >= the paper's 12.1%; one PPO seed: no Welch t; return 11 >= 7; no floor.json
+    assert ("| CartPole-v1 | BASE1 (PPO) | 2, 1 | 40.0 / 96.0 | 58.3% | 12.1% | - | 11.0 / 7.0 | yes | yes "
+            "| **pass** | - |") in text
     assert "| CartPole-v1 | `pspo` | 3 | interrupted (checkpoint at epoch 5 of 12) |" in text
     assert "| CartPole-v1 | `ppo` | 2 | not started |" in text
     assert "python benchmarks/run_grid.py --algos pspo ppo --seeds 1 2 3" in text
@@ -233,7 +234,8 @@ def test_report_shield_statistics_by_hand(tmp_path):
     # blocked: seed 1 sums 1..10 = 55, seed 2 twice that = 110 -> 82.5 ± 38.9 (ddof 1); fallbacks 1;
     # UB rows 100; fits 5; unsafe samples 10 and 8 -> 9 ± 1.4; first 10% of epochs: 6/10 and 3/8;
     # fit seconds 5 x 0.5 = 2.5 and 5 x 1.0 = 5 -> 4 ± 2 (rounded), of 100 s wall: 2.5% and 5% -> 3.75%.
-    assert ("| InvertedPendulum-v2 | `pspo` | 2 | 82 ± 39 | 1 ± 0 | 100 ± 0 | 5 ± 0 | 9 ± 1 | "
+    # failed 10 and 8; no diagnostics columns in these runs: "-".
+    assert ("| InvertedPendulum-v2 | `pspo` | 2 | 9 ± 1 | 82 ± 39 | 1 ± 0 | - | - | - | - | 100 ± 0 | 5 ± 0 | 9 ± 1 | "
             + report.pct((6 / 10 + 3 / 8) / 2) + " | 4 ± 2 (" + report.pct(0.0375) + ") |") in text
 
 
@@ -248,15 +250,16 @@ def test_report_variants_against_ppo_by_hand(tmp_path):
                  "episodic_return": 10.0} for e in range(1, 5)]
         make_run(job.seed_dir(root), name=f"CartPole-v1__{cell}__{seed}__1", rows=rows)
     text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
-    assert "## PSPO, its ablations and its variants against PPO" in text
+    assert "## Every cell: failures against PPO" in text
     for cell in ("aux_only", "shield_only"):
         x, p = np.array(failed[cell], float), np.array(failed["ppo"], float)
         t = (p.mean() - x.mean()) / np.sqrt(x.var(ddof=1) / 3 + p.var(ddof=1) / 3)
-        row = (f"| CartPole-v1 | `{cell}` | 3 | {x.mean():.1f} ± {x.std(ddof=1):.1f} | "
-               f"{report.pct(1 - x.mean() / p.mean())} | {t:+.1f} | 10.0 (10.0) |")
+        row = (f"| CartPole-v1 | `{cell}` | 3 | 4 × 4000 | {x.mean():.1f} ± {x.std(ddof=1):.1f} | 200 | "
+               f"{report.pct(1 - x.mean() / p.mean())} | {t:+.1f} | 10.0 ± 0.0 | - | - |")
         assert row in text, row
     # By hand: mean 83, s^2 7 against mean 110, s^2 100 -> t = 27 / sqrt(7/3 + 100/3) = 4.52.
-    assert "| `aux_only` | 3 | 83.0 ± 2.6 | 24.5% | +4.5 |" in text
+    assert "| `aux_only` | 3 | 4 × 4000 | 83.0 ± 2.6 | 200 | 24.5% | +4.5 |" in text
+    assert "| CartPole-v1 | `ppo` | 3 | 4 × 4000 | 110.0 ± 10.0 | 200 | - | - | 10.0 ± 0.0 |" in text  # not itself
 
 
 def test_bad_flags_are_refused_before_anything_is_written(tmp_path, capsys):
@@ -291,7 +294,7 @@ def test_report_refuses_an_unwritable_out_before_reading_runs(tmp_path, capsys):
 
 
 def test_report_pspo_against_every_baseline_by_hand(tmp_path):
-    """Claim (1) against each baseline: a SAC with fewer failures and a higher return is named as beating PSPO."""
+    """Claim (1) against each baseline: a SAC with fewer failures and a higher return is "no" on both counts."""
     root = str(tmp_path / "runs")
     jobs = {(j.cell, j.seed): j for j in rg.plan(algos=["pspo", "sac", "vpg"], envs=["LunarLanderContinuous-v2"],
                                                  seeds=[1, 2, 3], epochs=4)}
@@ -303,17 +306,17 @@ def test_report_pspo_against_every_baseline_by_hand(tmp_path):
         make_run(job.seed_dir(root), name=f"LunarLanderContinuous-v3__{cell}__{seed}__1", rows=rows)
     text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
     # By hand: PSPO mean 110, s^2 100; SAC mean 35, s^2 25 -> t = (35 - 110) / sqrt(100/3 + 25/3) = -11.6.
-    assert ("| LunarLanderContinuous-v2 | BASE2 (SAC) | 3, 3 | 110.0 / 35.0 | -214.3% | -11.6 | 100.0 / 250.0 "
-            "| no | no |") in text
+    # The paper's margin, the verdict and the floor's column are PPO's only: "-".
+    assert ("| LunarLanderContinuous-v2 | BASE2 (SAC) | 3, 3 | 110.0 / 35.0 | -214.3% | - | -11.6 | 100.0 / 250.0 "
+            "| no | no | - | - |") in text
     # VPG: mean 410, s^2 100 -> t = 300 / sqrt(200/3) = +36.7; PSPO's return is higher.
-    assert "| LunarLanderContinuous-v2 | BASE3 (VPG) | 3, 3 | 110.0 / 410.0 | 73.2% | +36.7 | 100.0 / -50.0 | yes | yes |" in text
-    assert ("- **LunarLanderContinuous-v2**: BASE2 (SAC) beats PSPO on both counts: 35.0 failed episodes against "
-            "PSPO's 110.0, at a final return of 250.0 against 100.0 (seeds: PSPO 3, BASE2 (SAC) 3).") in text
-    assert "BASE3 (VPG) beats" not in text
+    assert ("| LunarLanderContinuous-v2 | BASE3 (VPG) | 3, 3 | 110.0 / 410.0 | 73.2% | - | +36.7 | 100.0 / -50.0 "
+            "| yes | yes | - | - |") in text
 
 
 def test_report_survives_baselines_without_failures(tmp_path):
-    """PPO and SAC with no failure at all: reductions are '-', never a ZeroDivisionError; a tie is no win."""
+    """PPO and SAC with no failure at all: reductions are '-', never a ZeroDivisionError; a tie is no win, and no
+    reduction is below any margin."""
     root = str(tmp_path / "runs")
     jobs = {(j.cell, j.seed): j for j in rg.plan(algos=["pspo", "ppo", "sac", "shield_only"],
                                                  envs=["LunarLanderContinuous-v2"], seeds=[1, 2], epochs=4)}
@@ -322,9 +325,11 @@ def test_report_survives_baselines_without_failures(tmp_path):
                  "episodic_return": 5.0 if cell == "sac" else 1.0} for e in range(1, 5)]
         make_run(job.seed_dir(root), name=f"LunarLanderContinuous-v3__{cell}__{seed}__1", rows=rows)
     text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
-    assert "| LunarLanderContinuous-v2 | `shield_only` | 2 | 0.0 ± 0.0 | - |" in text
-    assert "| LunarLanderContinuous-v2 | BASE2 (SAC) | 2, 2 | 0.0 / 0.0 | - | - | 1.0 / 5.0 | no | no |" in text
-    assert "beats PSPO" not in text  # equal failures: not "fewer"
+    assert "| LunarLanderContinuous-v2 | `shield_only` | 2 | 4 × 4000 | 0.0 ± 0.0 | 40 | - | - |" in text
+    assert ("| LunarLanderContinuous-v2 | BASE2 (SAC) | 2, 2 | 0.0 / 0.0 | - | - | - | 1.0 / 5.0 | no | no | - | - |"
+            in text)  # equal failures: not "fewer"
+    assert ("| LunarLanderContinuous-v2 | BASE1 (PPO) | 2, 2 | 0.0 / 0.0 | - | 55.5% | - | 1.0 / 1.0 | no | yes "
+            "| **falls short** (failures) | - |") in text
 
 
 # -- PSPO+, diagnostics and screening runs in the report -------------------------------------------
@@ -435,9 +440,9 @@ def test_report_shield_diagnostics_by_hand(tmp_path):
     make_cell(root, env, "pspo", [linear_rows(4, 12, 1.0, **{c: new[c](1) for c in old})])
     zeros = {c: [0] * 4 for c in new} | {"shield_recall": [""] * 4}  # no refit: no recall
     make_cell(root, env, "shield_only", [linear_rows(4, 8, 1.0, **zeros)])
-    make_cell(root, env, "aux_only", [linear_rows(4, 8, 1.0, **{c: [0] * 4 for c in new})])  # no shield: left out
+    make_cell(root, env, "aux_only", [linear_rows(4, 8, 1.0, **{c: [0] * 4 for c in new})])  # no shield: zeros
     text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
-    table = text[text.index("## Shield diagnostics"):text.index("## Every cell")]
+    table = text[text.index("## Shield statistics and diagnostics"):text.index("## Every cell")]
     # pspo_plus: failed 10, 30; blocked 10, 20; fallbacks 1, 1; substituted 10, 20; fallback failures 2, 2;
     # substitute failures 1, 2; recall mean(0.6, 1.0) = 0.8 and 0.4 -> 0.60 ± 0.28.
     def ms(a, b, digits=0):
@@ -446,8 +451,8 @@ def test_report_shield_diagnostics_by_hand(tmp_path):
             f"{ms(0.8, 0.4, 2)} |") in table
     assert f"| {env} | `pspo` | 1 | 12 | 10 | 1 | - | - | - | - |" in table
     assert f"| {env} | `shield_only` | 1 | 8 | 0 | 0 | 0 | 0 | 0 | - |" in table
-    assert "`aux_only`" not in table and "| `aux_only` |" in text  # still in the shield statistics
-    assert "substitute failures (failures within 5 steps of a substituted step)" in table
+    assert f"| {env} | `aux_only` | 1 | 8 | 0 | 0 | 0 | 0 | 0 | 0.00 |" in table
+    assert "substitute failures (within 5 steps of a substitution)" in table
 
 
 def test_report_screening_runs_by_hand(tmp_path, capsys):
