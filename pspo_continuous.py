@@ -149,10 +149,10 @@ class Args:
     shield_memory: int = 5_000
     """safe samples kept in the shield's reservoir (every unsafe sample is kept); a refit's cost grows with it"""
     shield_fit: Literal["paper", "background"] = "background"
-    """beyond the paper, the default (as safe in 5-seed runs: README "Design decisions"): "background" fits the
-    forest on another thread while collection goes on (sklearn builds trees without the GIL); each fit takes
-    effect at the next refit or at the end of its epoch, steps fixed in advance, so runs stay reproducible;
-    "paper" puts each fit in force at once (Algorithm 1 L27)"""
+    """beyond the paper, the default (README "Design decisions": the paper variant's 5-seed cells fail no
+    more): "background" fits the forest on another thread while collection goes on (sklearn builds trees
+    without the GIL); each fit takes effect at the next refit or at the end of its epoch, steps fixed in
+    advance, so runs stay reproducible; "paper" puts each fit in force at once (Algorithm 1 L27)"""
     shield_init: Annotated[Optional[str], DESCRIBED] = None
     """beyond the paper, prior knowledge (not for the Table 2 comparison): an earlier run's directory or shield.pkl
     of the same env and shield kind; its memory starts this run's shield, fitted before the first step, so that
