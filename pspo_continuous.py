@@ -152,7 +152,8 @@ class Args:
     """beyond the paper, the default (README "Design decisions": the paper variant's 5-seed cells fail no
     more): "background" fits the forest on another thread while collection goes on (sklearn builds trees
     without the GIL); each fit takes effect at the next refit or at the end of its epoch, steps fixed in
-    advance, so runs stay reproducible; "paper" puts each fit in force at once (Algorithm 1 L27)"""
+    advance, so runs stay reproducible (the run's first fit, with no forest in force yet, at once); "paper"
+    puts each fit in force at once (Algorithm 1 L27)"""
     shield_init: Annotated[Optional[str], DESCRIBED] = None
     """beyond the paper, prior knowledge (not for the Table 2 comparison): an earlier run's directory or shield.pkl
     of the same env and shield kind; its memory starts this run's shield, fitted before the first step, so that

@@ -233,12 +233,15 @@ class AdaptiveShield:
         With no unsafe sample yet there is nothing to learn: everything stays allowed.
         beyond the paper: `background` fits on another thread and returns at once; the new forest
         takes effect at the next `fit` or `finish_fit`, a step the caller fixes in advance, so a
-        run stays reproducible. The forest is the one a plain fit of the same memory gives."""
+        run stays reproducible. The forest is the one a plain fit of the same memory gives. While
+        no forest is in force (the run's first fit), a fit is in force at once even in the
+        background mode: there is no forest to use meanwhile, and the first memory is small."""
         # sklearn (~0.8 s to import) is loaded at the first fit, not at start-up, and outside the fit's clock
         from sklearn.ensemble import RandomForestClassifier
 
         start = time.perf_counter()
         self.finish_fit()  # a fit still in flight takes effect now, before the next one is started
+        background = background and self.forest is not None
         fitted = False
         if self._n_unsafe > 0:
             self._recall()

@@ -458,13 +458,19 @@ def test_memory_with_unsafe_samples_only():
 
 def test_background_fit_is_the_plain_fit_in_force_only_after_finish_fit():
     rng = np.random.default_rng(11)
-    data = [discrete_data(rng, 1500) for _ in range(2)]
+    data = [discrete_data(rng, 1500) for _ in range(3)]
     obs = rng.normal(size=(256, 3)).astype(np.float32)
     # n_jobs=2: the background fit runs on one thread fewer, the plain one on two; the forests are the same.
     plain, bg = (AdaptiveShield(obs_dim=3, n_actions=4, n_estimators=8, memory_cap=1000, seed=9, n_jobs=2)
                  for _ in range(2))
+    # With no forest in force yet, the first fit is in force at once: nothing else could block meanwhile.
+    plain.record(*data[0])
+    bg.record(*data[0])
+    plain.fit()
+    assert bg.fit(background=True)["fitted"] and bg.finish_fit() == 0.0
+    np.testing.assert_array_equal(bg.unsafe_prob(obs, np.full(256, 1)), plain.unsafe_prob(obs, np.full(256, 1)))
     answers = []
-    for chunk in data:  # two refits each, the second on a memory the first fit did not see
+    for chunk in data[1:]:  # two refits each, the second on a memory the first fit did not see
         before = bg.unsafe_prob(obs, np.full(256, 1))
         plain.record(*chunk)
         bg.record(*chunk)
@@ -481,8 +487,8 @@ def test_background_fit_is_the_plain_fit_in_force_only_after_finish_fit():
         for a in range(4):
             np.testing.assert_array_equal(bg.unsafe_prob(obs, np.full(256, a)), plain.unsafe_prob(obs, np.full(256, a)))
         np.testing.assert_array_equal(bg.forest.predict_proba(obs), plain.forest.predict_proba(obs))
-    assert not np.array_equal(answers[0], answers[1])  # the second fit changed something
-    assert bg.finish_fit() == 0.0 and bg.n_fits == plain.n_fits == 2
+    assert not np.array_equal(answers[0], answers[1])  # the third fit changed something
+    assert bg.finish_fit() == 0.0 and bg.n_fits == plain.n_fits == 3
 
 
 def test_a_new_fit_puts_the_one_in_flight_in_force_first():
@@ -490,12 +496,17 @@ def test_a_new_fit_puts_the_one_in_flight_in_force_first():
     obs = rng.normal(size=(256, 3)).astype(np.float32)
     chained = AdaptiveShield(obs_dim=3, n_actions=4, n_estimators=8, seed=1, n_jobs=1)
     chained.record(*discrete_data(rng, 1500))
+    chained.fit(background=True)  # the first: in force at once
+    first_forest = chained.forest
+    assert first_forest is not None and chained._inflight is None
+    chained.record(*discrete_data(rng, 1500))
     chained.fit(background=True)
+    assert chained.forest is first_forest  # the second is in flight
     recall_forest = chained._inflight.result()[0]  # the forest the next fit's recall must use
     chained.record(*discrete_data(rng, 1500))
     chained.fit(background=True)  # waits for the first and puts it in force before starting
     assert chained.forest is recall_forest
     chained.finish_fit()
-    assert chained.forest is not recall_forest and chained.n_fits == 2
+    assert chained.forest is not recall_forest and chained.n_fits == 3
     want = reference_probs(chained.forest, obs, chained.label_columns)
     np.testing.assert_allclose(chained.unsafe_prob(obs, np.full(256, 3)), want[:, 3], atol=TOL)
