@@ -40,6 +40,8 @@ SCREEN_LAST_EPOCHS = 5  # the same for the short screening runs
 ACCEPT_RATIO, ACCEPT_T = 0.5, 2.3
 # The cell-name suffix of the flags that reproduce runs made with the shield defaults before issue 23.
 OLD_DEFAULTS = "_" + flags_tag(("--shield-memory", "20000", "--shield-fit", "paper"))
+# When the run's first background fit began to be in force at once (commit 87f4bc3; unix time, as run names end).
+FIRST_FIT_AT_ONCE = 1797583058
 PLUS_CELLS = [(e, cell_name(a, f)) for a, e, f in GRIDS["plus"]]  # (env, cell) the acceptance test is run on
 
 TABLE2_ALGOS = ("ppo", "sac", "vpg", "pspo", "pspo_plus")  # the paper's column order, then PSPO+
@@ -183,6 +185,8 @@ class RunInfo:
             status = run_status(seed_dir, target)
         self.status = status.describe(target or 0) + (", running now" if is_locked(seed_dir) else "")
         self.budget = self.config.get("epochs"), self.config.get("steps_per_epoch")
+        tail = os.path.basename(status.run_dir or "").rsplit("__", 1)[-1]
+        self.started = int(tail) if tail.isdigit() else None  # the run name's start time
         if status.state == "finished":
             self.metrics = read_metrics(os.path.join(status.run_dir, "metrics.csv"))
         self.finished = self.metrics is not None and len(self.metrics.get("epoch", [])) > 0
@@ -322,6 +326,11 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         if listed := [f"{env} `{c}`" for (env, c), fits in old.items() if fits and any(fits) == fitted]:
             w(f"{len(listed)} cells ran with the shield defaults before issue 23 (`--shield-memory 20000 --shield-fit "
               f"paper`) and {says}: " + ", ".join(listed) + ".\n")
+    if late := [f"{env} `{c}`" for env, c in ordered if any(
+            r.config.get("shield_fit") == "background" and r.metrics.get("shield_fits", [0])[-1] > 0
+            and (r.started or 0) < FIRST_FIT_AT_ONCE for r in cells[(env, c)])]:
+        w(f"{len(late)} cells fitted the shield in the background before the run's first fit was put in force at once "
+          "(commit 87f4bc3) and are not rerun yet: their commands now give other runs: " + ", ".join(late) + ".\n")
     w("## Table 2: failed / total episodes over all of training\n")
     w("Failed (ended by a Table 1 violation) / all finished episodes over training: the last row's "
       "`cumulative_failures` / `cumulative_episodes`. The paper gives one number per cell (seeds not stated).\n")
