@@ -341,8 +341,8 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
     executed = jnp.take_along_axis(clipped, idx[:, None, None], axis=1)[:, 0]
     if recovery is not None:
         dynamics, spec, greedy = recovery
-        executed, planned = recover(dynamics, obs, candidates, fallback, executed, jax.random.fold_in(key, 1), spec,
-                                    greedy, low=low, high=high)
+        executed, planned = recover(dynamics, obs, candidates, executed, jax.random.fold_in(key, 1), spec, greedy,
+                                    low=low, high=high)
         sampled = jnp.where(planned[:, None], executed, sampled)  # the planner's action is its own sample
     return sampled, executed, gaussian_log_prob(mean, log_std, sampled), candidates, blocked, fallback
 

@@ -406,8 +406,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         action = jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0]
         if args.recovery == "model":  # beyond the paper: where pi's predicted path breaks, the planner's action
             greedy = lambda s: jnp.argmax(actor.apply(actor_params, s), axis=-1)
-            action, _ = recover(dynamics, obs, candidates, fallback, action, jax.random.fold_in(sub, 1), spec, greedy,
-                                n_actions)
+            action, _ = recover(dynamics, obs, candidates, action, jax.random.fold_in(sub, 1), spec, greedy, n_actions)
         logp, _ = log_prob_entropy(logits, action)
         return action, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 

@@ -5,8 +5,8 @@ steps (the landers' corridor) it flags doomed states without saying which action
 (results/README.md). This adds model predictive shielding: a dynamics model fitted to the run's
 own transitions checks, at every step, the action about to run followed by pi's own greedy actions
 for HORIZON steps. Where that path is predicted to break the env's Table 1 constraint, a planner
-compares it with other sequences: each of pi's other candidates followed by pi, and random held
-action blocks (a lander tilts, then thrusts). The first action of
+compares it with other sequences: each of pi's other candidates followed by pi, constant actions,
+and random held action blocks (a lander tilts, then thrusts). The first action of
 the sequence predicted to stay safe longest runs; the checked path comes first, so it wins ties and
 the planner changes nothing where it sees no better way. Everything here is a pure jitted function
 except the host-side replay memory and its refit.
@@ -27,7 +27,7 @@ from shield.envs import EnvSpecError
 
 HORIZON, BLOCK, SEQUENCES = 50, 5, 32  # 32 sampled sequences of 10 held blocks of 5 steps per state
 LAYERS, HIDDEN = 1, 128  # the model: one hidden layer, ~7x fewer multiply-adds a planning step than two
-SLOTS = 4  # states planned for at one env step, at most (static shapes)
+HELD_GRID = 27  # continuous: every action of {low, middle, high}^A held throughout, if there are at most this many
 
 
 def traced_constraint(spec):
@@ -77,7 +77,8 @@ def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, h
     """For E states (E, D) and pi's candidates (E, K[, A]): the first action of the sequence with the most
     predicted safe steps (E[, A]), and that count (E,). Sequence k < K is candidate k, then `policy`
     (pi's greedy action) in every predicted state; then K sequences that hold candidate k for a block,
-    then random blocks; then (discrete) one constant sequence per action; the rest random blocks."""
+    then random blocks; then constant sequences (discrete: one per action; continuous: `held_actions`);
+    the rest random blocks."""
     safe, E, K, B = traced_constraint(spec), obs.shape[0], candidates.shape[1], HORIZON // BLOCK
     L = min(K, SEQUENCES)  # candidates that lead a held-block sequence
     if n_actions:
@@ -87,7 +88,9 @@ def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, h
     else:
         candidates = jnp.clip(candidates, low, high)
         blocks = jax.random.uniform(key, (E, SEQUENCES, B, low.shape[0]), minval=low, maxval=high)
-        blocks = blocks.at[:, :L, 0].set(candidates[:, :L])
+        held = held_actions(low, high)
+        constant = jnp.broadcast_to(held[None, :, None], (E, held.shape[0], B, low.shape[0]))
+        blocks = jnp.concatenate([blocks[:, :L].at[:, :, 0].set(candidates[:, :L]), constant, blocks[:, L:]], axis=1)
     led = jnp.broadcast_to(candidates[:, :, None], (E, K, HORIZON) + candidates.shape[2:])  # pi takes over below
     actions = jnp.concatenate([led, jnp.repeat(blocks, BLOCK, axis=2)], axis=1)  # (E, S, H[, A])
 
@@ -106,6 +109,19 @@ def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, h
     return actions[jnp.arange(E), best, 0], n_safe[jnp.arange(E), best]
 
 
+def held_actions(low, high):
+    """The continuous planner's constant sequences (H, A): every corner, edge middle and the centre of the
+    action box ({low, middle, high}^A: a lander's main and side engines off, half or full, together)
+    where there are at most HELD_GRID of them; else the centre and each axis at its low and high end."""
+    mid, A = (low + high) / 2, low.shape[0]
+    if 3 ** A <= HELD_GRID:
+        index = np.stack(np.meshgrid(*[np.arange(3)] * A, indexing="ij"), -1).reshape(-1, A)
+        return jnp.stack([low, mid, high])[index, np.arange(A)]
+    ends = jnp.broadcast_to(mid, (2 * A, A))
+    ends = ends.at[np.arange(A), np.arange(A)].set(low).at[A + np.arange(A), np.arange(A)].set(high)
+    return jnp.concatenate([mid[None], ends])
+
+
 def path_safe_steps(arrays, obs, first, policy, spec, n_actions=None):
     """The model's check (E,): predicted safe steps of `first`, then `policy` in every predicted state."""
     safe = traced_constraint(spec)
@@ -120,30 +136,24 @@ def path_safe_steps(arrays, obs, first, policy, spec, n_actions=None):
     return jax.lax.scan(step, init, None, length=HORIZON)[0][3]
 
 
-def recover(arrays, obs, candidates, fallback, executed, key, spec, policy, n_actions=None, low=None, high=None):
+def recover(arrays, obs, candidates, executed, key, spec, policy, n_actions=None, low=None, high=None):
     """`executed` (E[, A]) with the planner's action in the rows it improves, and the mask of those rows.
-    The model checks every env's path (`executed`, then `policy`); up to SLOTS envs whose path breaks
-    the constraint within HORIZON steps are planned for, those that fall back first, then the soonest
-    to break. A plan replaces `executed` only where it is predicted safe for longer. The planner runs
-    only on the steps where some env's path breaks, and not before the model's first fit."""
-    E = fallback.shape[0]
+    The model checks every env's path (`executed`, then `policy`); every env whose path breaks the
+    constraint within HORIZON steps is planned for, and a plan replaces `executed` only where it is
+    predicted safe for longer. The planner runs only on the steps where some env's path breaks, and
+    not before the model's first fit."""
     n_path = path_safe_steps(arrays, obs, executed, policy, spec, n_actions)
     breaks = (n_path < HORIZON) & arrays["ready"]
-    slots = min(SLOTS, E)
-    # the envs whose path breaks, those the shield falls back on first, each group soonest first
-    order = jnp.where(breaks, n_path - jnp.where(fallback, HORIZON + 1, 0), 2 * HORIZON + 1)
-    rows = jnp.argsort(order)[:slots]
     # the executed action leads the candidates, so its own path is sequence 0 and wins every tie
-    led = candidates[rows].at[:, 0].set(executed[rows])
+    led = candidates.at[:, 0].set(executed)
 
     def planned():
-        action, n_safe = plan(arrays, obs[rows], led, key, spec, policy, n_actions, low, high)
-        changed = action != executed[rows] if n_actions else (action != executed[rows]).any(-1)
-        return action, (n_safe > n_path[rows]) & breaks[rows] & changed  # a plan that keeps the action is none
+        action, n_safe = plan(arrays, obs, led, key, spec, policy, n_actions, low, high)
+        changed = action != executed if n_actions else (action != executed).any(-1)
+        return action, (n_safe > n_path) & breaks & changed  # a plan that keeps the action is none
 
-    action, better = jax.lax.cond(breaks.any(), planned, lambda: (executed[rows], jnp.zeros(slots, bool)))
-    rows = jnp.where(better, rows, E)  # out of range: dropped below
-    return executed.at[rows].set(action, mode="drop"), jnp.zeros(E, bool).at[rows].set(True, mode="drop")
+    action, better = jax.lax.cond(breaks.any(), planned, lambda: (executed, jnp.zeros(breaks.shape, bool)))
+    return jnp.where(better if n_actions else better[:, None], action, executed), better
 
 
 class DynamicsModel:

@@ -93,36 +93,65 @@ def test_the_check_follows_pi_from_the_executed_action():
                                                   n_actions=3), recovery.HORIZON)
 
 
-def test_recover_plans_where_pis_path_breaks_fallbacks_first_and_only_with_a_fitted_model():
+def test_recover_plans_for_every_env_whose_path_breaks_and_only_with_a_fitted_model():
     model = line_model()
-    E = recovery.SLOTS + 3
+    E = 7
     x = jnp.array([0.12] * (E - 2) + [-0.1, 0.12])[:, None]
     candidates = jnp.zeros((E, 10), jnp.int32)  # every candidate pushes right
     executed = jnp.zeros(E, jnp.int32)
-    fallback = jnp.array([False] * (E - 2) + [True, True])
     key = jax.random.PRNGKey(0)
-    action, planned = recover(model, x, candidates, fallback, executed, key, spec=LINE, policy=push_right, n_actions=3)
-    # Every path from 0.12 breaks; the one from -0.1 (-0.05, then pi holds left of 0) does not, so that
-    # fallback keeps its action and takes no slot. The breaking fallback comes first, the others in order.
-    rows = [E - 1] + list(range(recovery.SLOTS - 1))
-    np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), sorted(rows))
-    assert (np.asarray(action)[rows] != 0).all() and (np.asarray(action)[~np.asarray(planned)] == 0).all()
+    action, planned = recover(model, x, candidates, executed, key, spec=LINE, policy=push_right, n_actions=3)
+    # Every path from 0.12 breaks and is replaced by a push left or a hold; the one from -0.1 (-0.05, then
+    # pi holds left of 0) does not, and keeps its action.
+    rows = [i for i in range(E) if i != E - 2]
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), rows)
+    assert (np.asarray(action)[rows] != 0).all() and int(action[E - 2]) == 0
     # Holding at 0.12 is safe, but pi pushes next: the path breaks. The best plan (hold on) starts with the
     # executed action, so nothing is replaced and nothing counts as planned.
-    one = dict(x=x[:1], candidates=jnp.full((1, 10), 2), fallback=jnp.zeros(1, bool), executed=jnp.full(1, 2))
-    kept, none = recover(model, one["x"], one["candidates"], one["fallback"], one["executed"], key, spec=LINE,
-                         policy=push_right, n_actions=3)
+    one = dict(x=x[:1], candidates=jnp.full((1, 10), 2), executed=jnp.full(1, 2))
+    kept, none = recover(model, one["x"], one["candidates"], one["executed"], key, spec=LINE, policy=push_right,
+                         n_actions=3)
     assert int(kept[0]) == 2 and not bool(none[0])
     assert path_safe_steps(model, one["x"], one["executed"], spec=LINE, policy=push_right, n_actions=3)[0] == 2
     # More candidates than sampled sequences: the first SEQUENCES lead a block sequence, the planner still runs.
     many = jnp.zeros((E, recovery.SEQUENCES + 8), jnp.int32)
-    action, planned = recover(model, x, many, fallback, executed, key, spec=LINE, policy=push_right, n_actions=3)
-    np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), sorted(rows))
+    action, planned = recover(model, x, many, executed, key, spec=LINE, policy=push_right, n_actions=3)
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), rows)
     # pi's own path safe everywhere (it holds after the executed push), or a model never fitted: nothing changes
     for arrays, policy in ((model, hold), (dict(model, ready=np.asarray(False)), push_right)):
-        same, none = recover(arrays, x, candidates, fallback, executed, key, spec=LINE, policy=policy, n_actions=3)
+        same, none = recover(arrays, x, candidates, executed, key, spec=LINE, policy=policy, n_actions=3)
         np.testing.assert_array_equal(same, executed)
         assert not np.asarray(none).any()
+
+
+def test_held_actions_are_the_action_boxs_grid_or_its_axis_ends():
+    grid = np.asarray(recovery.held_actions(jnp.array([-1.0, 0.0]), jnp.array([1.0, 2.0])))
+    expected = [(a, b) for a in (-1.0, 0.0, 1.0) for b in (0.0, 1.0, 2.0)]
+    assert sorted(map(tuple, grid.tolist())) == sorted(expected)
+    ends = np.asarray(recovery.held_actions(-jnp.ones(4), jnp.ones(4)))  # 3^4 = 81 > HELD_GRID: the axis ends
+    assert ends.shape == (9, 4) and (ends[0] == 0).all()
+    assert sorted(map(tuple, ends[1:].tolist())) == sorted(map(tuple, np.concatenate([-np.eye(4), np.eye(4)]).tolist()))
+
+
+def test_continuous_planner_finds_the_held_centre_where_nothing_else_stays_safe():
+    # x' = x + 0.1 a (swish(a) - swish(-a) = a), |x| < 0.05 from x = 0: any push of 0.5 or more in sum breaks
+    # it, so pi (push right), its candidates and the random blocks all break; only a = 0 held stays safe.
+    w1 = np.zeros((2, recovery.HIDDEN), np.float32)
+    w1[1, 0], w1[1, 1] = 1.0, -1.0
+    w2 = np.zeros((recovery.HIDDEN, 1), np.float32)
+    w2[0, 0], w2[1, 0] = 0.1, -0.1
+    model = {"params": {"params": {"Dense_0": {"kernel": w1, "bias": np.zeros(recovery.HIDDEN, np.float32)},
+                                   "Dense_1": {"kernel": w2, "bias": np.zeros(1, np.float32)}}},
+             "x_mean": np.zeros(2, np.float32), "x_std": np.ones(2, np.float32), "d_mean": np.zeros(1, np.float32),
+             "d_std": np.ones(1, np.float32), "ready": np.asarray(True)}
+    np.testing.assert_allclose(recovery.predict_next(model, jnp.zeros((3, 1)), jnp.array([[-1.0], [0.0], [0.5]]))[:, 0],
+                               [-0.1, 0.0, 0.05], atol=1e-6)
+    narrow = EnvSpec("LineC-v0", ("x",), lambda o: abs(o["x"]) < 0.05, epsilon=0.5, n_ss_update=5, penalty=-1.0,
+                     epochs=1, discrete=False)
+    push = lambda s: jnp.ones(s.shape[:-1] + (1,))
+    action, n_safe = plan(model, jnp.zeros((1, 1)), jnp.ones((1, 10, 1)), jax.random.PRNGKey(0), spec=narrow,
+                          policy=push, low=jnp.array([-1.0]), high=jnp.array([1.0]))
+    assert int(n_safe[0]) == recovery.HORIZON and float(action[0, 0]) == 0.0
 
 
 def test_dynamics_model_keeps_the_latest_transitions_within_episodes_and_learns_them():
