@@ -42,7 +42,7 @@ VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "discrete_shield": "relabel", "distill_ub_weight": "once",
               "epsilon": None, "recovery": "none"},  # epsilon None: Table 1's
     "plus": {"substitute_update": "penalty", "label_horizon": 10, "discrete_shield": "binary",
-             "distill_ub_weight": "multiplicity", "epsilon": 0.6, "recovery": "none"},
+             "distill_ub_weight": "multiplicity", "epsilon": 0.6, "recovery": "model"},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -95,7 +95,7 @@ class Args:
     """'none': the shield alone (the paper). 'model': model predictive shielding on top: a dynamics model of
     this run's transitions checks the action about to run followed by pi's greedy actions, and where that
     path is predicted to break the constraint, the first action of a sequence predicted to stay safe
-    longer runs instead (shield/recovery.py). Default: the variant's"""
+    longer runs instead (shield/recovery.py). Default: the variant's (paper: none, plus: model)"""
 
     # Policy phase (PPO)
     gamma: float = 0.99

@@ -41,14 +41,16 @@ def traced_constraint(spec):
         jax.eval_shape(safe, jax.ShapeDtypeStruct((2, len(spec.obs_names)), jnp.float32))
     except Exception as e:
         raise EnvSpecError(f"--recovery model traces the constraint of {spec.gym_id} over batches, which failed "
-                           f"({type(e).__name__}): write it with & and | and one comparison per term") from None
+                           f"({type(e).__name__}): write it with & and | and one comparison per term, or pass "
+                           "--recovery none") from None
     return safe
 
 
 def recovery_refusal(spec, shield: bool) -> str | None:
     """Why --recovery model cannot run with this env and --shield setting, in one line; None if it can."""
     if not shield:
-        return "--recovery model keeps its dynamics model in the shield: not with --no-shield"
+        return "--recovery model (--variant plus sets it) keeps its dynamics model in the shield: not with --no-shield " \
+               "(add --recovery none)"
     try:
         traced_constraint(spec)
     except EnvSpecError as e:

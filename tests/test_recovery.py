@@ -191,6 +191,11 @@ def test_recovery_is_refused_without_a_shield(module, script, env, tmp_path):
     with pytest.raises(ArgumentError, match="not with --no-shield"):
         parse(module.Args, script, module.validate, ["--env-id", env, "--recovery", "model", "--no-shield",
                                                      "--output-dir", str(tmp_path)])
+    with pytest.raises(ArgumentError, match=r"--variant plus sets it.*add --recovery none"):  # the variant's default
+        parse(module.Args, script, module.validate, ["--env-id", env, "--variant", "plus", "--no-shield",
+                                                     "--output-dir", str(tmp_path)])
+    assert parse(module.Args, script, module.validate, ["--env-id", env, "--variant", "plus", "--no-shield", "--recovery",
+                                                        "none", "--output-dir", str(tmp_path)])[0].recovery == "none"
 
 
 def test_the_dynamics_model_travels_with_the_pickled_shield():
