@@ -276,11 +276,13 @@ def test_plus_variant_runs_and_its_diagnostics_add_up(runs):
     with open(os.path.join(r["dir"], "config.json")) as f:
         config = json.load(f)
     assert (config["variant"], config["substitute_update"], config["label_horizon"]) == ("plus", "penalty", 3)
-    assert config["epsilon"] == pc.VARIANTS["plus"]["epsilon"]
+    assert config["epsilon"] == pc.VARIANTS["plus"]["epsilon"] and config["recovery"] == "model"
     blocked = 0
     for x in r["rows"]:
         assert int(x["fallback_failures"]) <= int(x["failures"]) and int(x["substitute_failures"]) <= int(x["failures"])
-        assert int(x["substituted_steps"]) * 1 <= int(x["blocked_candidates"])  # a substitution blocks >= 1 candidate
+        assert int(x["substituted_steps"]) <= config["steps_per_epoch"]  # per epoch; the planner's count too
+        if x["epoch"] == "1":  # the planner waits for the model's first fit: a substitution blocks >= 1 candidate
+            assert int(x["substituted_steps"]) <= int(x["blocked_candidates"])
         assert x["shield_recall"] == "" or 0.0 <= float(x["shield_recall"]) <= 1.0
         blocked += int(x["blocked_candidates"])
     assert blocked > 0
