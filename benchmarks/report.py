@@ -40,6 +40,7 @@ SCREEN_LAST_EPOCHS = 5  # the same for the short screening runs
 ACCEPT_RATIO, ACCEPT_T = 0.5, 2.3
 # The cell-name suffix of the flags that reproduce runs made with the shield defaults before issue 23.
 OLD_DEFAULTS = "_" + flags_tag(("--shield-memory", "20000", "--shield-fit", "paper"))
+NO_RECOVERY = "_" + flags_tag(("--recovery", "none"))  # PSPO+ before --variant plus took --recovery model
 # When the run's first background fit began to be in force at once (commit 87f4bc3; unix time, as run names end).
 FIRST_FIT_AT_ONCE = 1797583058
 PLUS_CELLS = [(e, cell_name(a, f)) for a, e, f in GRIDS["plus"]]  # (env, cell) the acceptance test is run on
@@ -319,7 +320,7 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
 
     old = {(env, c): [r.metrics.get("shield_fits", [0])[-1] > 0 for r in cells[(env, c)] if r.config.get("shield")
                       and r.config.get("shield_memory") == 20000 and r.config.get("shield_fit", "paper") == "paper"]
-           for env, c in ordered if not c.endswith(OLD_DEFAULTS)}  # (env, cell) -> whether each old run fitted
+           for env, c in ordered if OLD_DEFAULTS + "_" not in c + "_"}  # (env, cell) -> whether each old run fitted
     for fitted, says in ((True, "are not rerun yet: their commands now give other runs"), (False, (
             "never fitted the shield (ε = 1 never blocks), so the new defaults change only their `shield_memory` "
             "column (the reservoir's size)"))):
@@ -431,19 +432,23 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         w("Where the failures of a missed cell happened (its diagnostics, summed over its seeds):\n")
         w("\n".join(line for line in why if line) + "\n")
 
-    before = [(env, c) for env, c in ordered if (env, c + OLD_DEFAULTS) in stats]
+    # PSPO+ cells against the PSPO+ of both old defaults: without the recovery too (issue 22)
+    older = {(env, c): next(o for o in (c + OLD_DEFAULTS, c + OLD_DEFAULTS + NO_RECOVERY) if (env, o) in stats)
+             for env, c in ordered if {(env, c + OLD_DEFAULTS), (env, c + OLD_DEFAULTS + NO_RECOVERY)} & set(stats)}
+    before = list(older)
     if before:
         w("## The shield's defaults of issue 23 against the old ones\n")
         w("The scripts fit the shield on a 5000-row safe reservoir, on another thread (`--shield-memory 5000 "
           "--shield-fit background`); before issue 23, on 20000 rows, each fit in force at once. Each cell rerun with "
           f"the new defaults beside its runs with the old ones (`<cell>{OLD_DEFAULTS}`, the flags that reproduce "
-          "them). Welch t as above, the old runs in PPO's place: negative means more failures with the new defaults.\n")
+          f"them; PSPO+ cells: `<cell>{OLD_DEFAULTS}{NO_RECOVERY}`, also before `--variant plus` took `--recovery "
+          "model`). Welch t as above, the old runs in PPO's place: negative means more failures with the new defaults.\n")
         rows = []
         for env, c in before:
-            s, old = stats[(env, c)], stats[(env, c + OLD_DEFAULTS)]
-            rows.append([env, f"`{c}`", f"{s['failures'][2]}, {old['failures'][2]}", pair(s, old, "failures", std=True),
+            s, old = stats[(env, c)], stats[(env, older[(env, c)])]
+            rows.append([env, f"`{c}` / `{older[(env, c)]}`", f"{s['failures'][2]}, {old['failures'][2]}", pair(s, old, "failures", std=True),
                          tfmt(welch_t(s, old)), pair(s, old, "final_return")])
-        table(w, "environment | cell | n (new, old) | failed new / old | Welch t | final return new / old", rows)
+        table(w, "environment | cell (new / old) | n (new, old) | failed new / old | Welch t | final return new / old", rows)
 
     shield_cells = [(env, c) for env, c in ordered if algo_of_cell(c) in SHIELD_ALGOS]
     if shield_cells:
