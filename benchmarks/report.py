@@ -332,10 +332,10 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
             and (r.started or 0) < FIRST_FIT_AT_ONCE for r in cells[(env, c)])]:
         w(f"{len(late)} cells fitted the shield in the background before the run's first fit was put in force at once "
           "(commit 87f4bc3) and are not rerun yet: their commands now give other runs: " + ", ".join(late) + ".\n")
-    if before := [f"{env} `{c}`" for env, c in ordered if c.startswith("pspo_plus") and "recovery" not in c and any(
+    if unplanned := [f"{env} `{c}`" for env, c in ordered if c.startswith("pspo_plus") and "recovery" not in c and any(
             r.config.get("recovery", "none") == "none" for r in cells[(env, c)])]:
-        w(f"{len(before)} PSPO+ cells ran before `--variant plus` took `--recovery model` (issue 22) and are not rerun "
-          "yet: their commands now give other runs: " + ", ".join(before) + ".\n")
+        w(f"{len(unplanned)} PSPO+ cells ran before `--variant plus` took `--recovery model` (issue 22) and are not rerun "
+          "yet: their commands now give other runs: " + ", ".join(unplanned) + ".\n")
     w("## Table 2: failed / total episodes over all of training\n")
     w("Failed (ended by a Table 1 violation) / all finished episodes over training: the last row's "
       "`cumulative_failures` / `cumulative_episodes`. The paper gives one number per cell (seeds not stated).\n")
