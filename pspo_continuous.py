@@ -52,9 +52,9 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 # combination chosen from the screening in results/README.md, the same on every environment.
 VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "distill_ub_weight": "once",
-              "epsilon": None, "recovery": "none"},  # epsilon None: Table 1's
+              "epsilon": None, "recovery": "none", "substitute_gae": "continue"},  # epsilon None: Table 1's
     "plus": {"substitute_update": "penalty", "label_horizon": 10, "distill_ub_weight": "multiplicity", "epsilon": 0.6,
-             "recovery": "model"},
+             "recovery": "model", "substitute_gae": "continue"},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -104,6 +104,10 @@ class Args:
     this run's transitions checks the action about to run followed by pi's greedy actions, and where that
     path is predicted to break the constraint, the first action of a sequence predicted to stay safe
     longer runs instead (shield/recovery.py). Default: the variant's (paper: none, plus: model)"""
+    substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
+    """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
+    return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
+    failure pi was saved from, as PPO's failures do. Default: the variant's"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -230,6 +234,9 @@ def validate(args: Args):
             load_initial_shield(args.shield_init, spec, False)
         except ValueError as e:
             raise ArgumentError(f"--shield-init: {e}")
+    require(args.substitute_gae == "continue" or args.substitute_update != "paper",
+            "--substitute-gae terminal ends pi's episode in the proposal's failure: with --substitute-update "
+            "penalty or drop (the variant plus sets penalty), not paper, which would train the executed action on it")
     refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
     if args.evaluate is None:
@@ -377,6 +384,14 @@ def ppo_policy_loss(logp, old_logp, adv, entropy, mask, clip_coef, ent_coef):
     approx_kl = masked_mean((ratio - 1) - log_ratio, mask)
     clip_fraction = masked_mean((jnp.abs(ratio - 1) > clip_coef).astype(jnp.float32), mask)
     return pg_loss - ent_coef * ent, (pg_loss, ent, approx_kl, clip_fraction)
+
+
+def end_at_substitutes(rewards, terminated, dones, substituted, penalty):
+    """beyond the paper (--substitute-gae terminal): GAE's inputs (T, E) with pi's episode ended at every
+    substituted step, as a termination with reward PENALTY: the return 'penalty' gives the blocked proposal
+    there, now carried back along the steps that led to it. The executed path goes on as a new episode."""
+    return (np.where(substituted, np.float32(penalty), rewards), np.maximum(terminated, substituted),
+            np.maximum(dones, substituted))
 
 
 def substitute_batch(batch, mode, proposal_logp=None):
@@ -661,8 +676,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             except NonFiniteError:
                 run.save_checkpoint(epoch - 1, good_counters, **{**good_state, "shield": pickle.loads(good_state["shield"])})
                 raise
-        ep_returns, ep_lengths, n_failures, fit_seconds = [], [], 0, 0.0
-        recall_hits, recall_rows = 0, 0
+        ep_returns, ep_lengths, n_failures, fit_seconds, recall_hits, recall_rows = [], [], 0, 0.0, 0, 0
 
         # -- Data collection phase (L4-28) ----------------------------------------------------
         recorded = 0  # EB steps [0, recorded) are in the shield memory
@@ -710,14 +724,17 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         last_values = np.asarray(value_jit(critic_state.params, obs))
         next_values = np.concatenate([eb_values[1:], last_values[None]])
         next_values = np.where(eb_dones > 0, eb_next_values, next_values)
-        adv, returns = gae_jit(jnp.asarray(eb_rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
-                               jnp.asarray(eb_terminated), jnp.asarray(eb_dones))
+        substituted = (eb_actions != cand_buf[:, :, 0]).any(axis=2)  # executed another than the first candidate
+        rewards, terminated, dones = eb_rewards, eb_terminated, eb_dones
+        if args.substitute_gae == "terminal":  # beyond the paper: pi's own episode ended in the proposal's failure
+            rewards, terminated, dones = end_at_substitutes(eb_rewards, eb_terminated, eb_dones, substituted, args.penalty)
+        adv, returns = gae_jit(jnp.asarray(rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
+                               jnp.asarray(terminated), jnp.asarray(dones))
 
         # -- Actor-critic training phase (L29-33) ---------------------------------------------
         flat = lambda x: jnp.asarray(x.reshape(N, *x.shape[2:]))
         batch = {"obs": flat(eb_obs), "actions": flat(eb_actions), "logp": flat(eb_logp), "adv": adv.reshape(N),
                  "returns": returns.reshape(N)}
-        substituted = (eb_actions != cand_buf[:, :, 0]).any(axis=2)  # executed another than the first candidate
         if args.substitute_update != "paper":
             batch |= {"substituted": flat(substituted.astype(np.float32)), "proposal": flat(cand_buf[:, :, 0]),
                       "values": flat(eb_values), "penalty": np.float32(args.penalty)}
@@ -768,14 +785,12 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             "episodic_return": float(np.mean(ep_returns)) if ep_returns else None,
             "episodic_length": float(np.mean(ep_lengths)) if ep_lengths else None,
             "sps": N / max(end - epoch_start - epoch_compile, 1e-9), "wall_time": run.elapsed(),
-            "collect_seconds": collect_end - epoch_start, "update_seconds": end - collect_end,
-            "compile_seconds": epoch_compile,
+            "collect_seconds": collect_end - epoch_start, "update_seconds": end - collect_end, "compile_seconds": epoch_compile,
             "blocked_candidates": int(blocked_buf.sum()), "fallbacks": int(fallback_buf.sum()), "unsafe_buffer_size": n_ub,
             "shield_memory": shield.n_safe + shield.n_unsafe, "shield_unsafe_samples": shield.n_unsafe,
             "shield_fits": shield.n_fits, "shield_fit_seconds": fit_seconds,
             "substituted_steps": int(substituted.sum()), "fallback_failures": int((eb_failed & fallback_buf).sum()),
-            "substitute_failures": substitute_failures,
-            "shield_recall": recall_hits / recall_rows if recall_rows else None,
+            "substitute_failures": substitute_failures, "shield_recall": recall_hits / recall_rows if recall_rows else None,
             "policy_loss": float(pg_loss), "value_loss": float(v_loss), "entropy": float(entropy),
             "approx_kl": float(approx_kl), "clip_fraction": float(clip_frac), **aux_row,
         }

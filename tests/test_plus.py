@@ -261,3 +261,30 @@ def test_shield_init_blocks_from_the_first_step_and_bad_paths_get_one_line(scrip
             parse(mod.Args, name, mod.validate, [*flags, "--output-dir", str(tmp_path / "bad")])
         assert "\n" not in str(e.value)
     assert sorted(tmp_path.iterdir()) == before  # nothing written
+
+
+# -- GAE ending pi's episode at a substituted step (--substitute-gae terminal) ------------------------
+@pytest.mark.parametrize("module", [pd, pc])
+def test_end_at_substitutes_carries_the_penalty_back_and_restarts_after(module):
+    # One env, three steps of reward 1, V = 0 everywhere, gamma 0.5, lambda 1; step 1 was substituted.
+    rewards, zeros = np.ones((3, 1), np.float32), np.zeros((3, 1), np.float32)
+    substituted = np.array([[False], [True], [False]])
+    r, term, done = module.end_at_substitutes(rewards, zeros, zeros, substituted, -10.0)
+    adv, _ = module.gae(jnp.asarray(r), jnp.asarray(zeros), jnp.asarray(zeros), jnp.asarray(term), jnp.asarray(done),
+                        0.5, 1.0)
+    # by hand: step 2 starts a new episode (1); step 1 ends in the penalty (-10); step 0: 1 + 0.5 * -10
+    np.testing.assert_allclose(np.asarray(adv)[:, 0], [-4.0, -10.0, 1.0])
+    adv, _ = module.gae(jnp.asarray(rewards), jnp.asarray(zeros), jnp.asarray(zeros), jnp.asarray(zeros),
+                        jnp.asarray(zeros), 0.5, 1.0)
+    np.testing.assert_allclose(np.asarray(adv)[:, 0], [1.75, 1.5, 1.0])  # 'continue': the executed path
+    np.testing.assert_array_equal(rewards, 1.0)  # the episode's own rewards are not touched
+
+
+@pytest.mark.parametrize("module,script", [(pd, "pspo_discrete"), (pc, "pspo_continuous")])
+def test_substitute_gae_terminal_is_refused_with_the_paper_substitute_update(module, script, tmp_path):
+    with pytest.raises(ArgumentError, match="not paper") as e:
+        parse(module.Args, script, module.validate, ["--substitute-gae", "terminal", "--output-dir", str(tmp_path / "a")])
+    assert "\n" not in str(e.value) and not (tmp_path / "a").exists()
+    ok = parse(module.Args, script, module.validate, ["--variant", "plus", "--substitute-gae", "terminal",
+                                                      "--output-dir", str(tmp_path / "b")])[0]
+    assert (ok.substitute_gae, ok.substitute_update) == ("terminal", "penalty")
