@@ -41,6 +41,7 @@ ACCEPT_RATIO, ACCEPT_T = 0.5, 2.3
 # The cell-name suffix of the flags that reproduce runs made with the shield defaults before issue 23.
 OLD_DEFAULTS = "_" + flags_tag(("--shield-memory", "20000", "--shield-fit", "paper"))
 NO_RECOVERY = "_" + flags_tag(("--recovery", "none"))  # PSPO+ before --variant plus took --recovery model
+CANDIDATE = "_" + flags_tag(("--substitute-gae", "terminal"))  # a PSPO+ cell with the option screened for plus
 # When the run's first background fit began to be in force at once (commit 87f4bc3; unix time, as run names end).
 FIRST_FIT_AT_ONCE = 1797583058
 PLUS_CELLS = [(e, cell_name(a, f)) for a, e, f in GRIDS["plus"]]  # (env, cell) the acceptance test is run on
@@ -71,8 +72,7 @@ def read_metrics(path: str) -> dict[str, np.ndarray]:
 
 
 def _finite(a) -> np.ndarray:
-    a = np.asarray(a, dtype=float)
-    return a[np.isfinite(a)]
+    return (a := np.asarray(a, dtype=float))[np.isfinite(a)]
 
 
 def _last_finite(a) -> float:
@@ -102,9 +102,7 @@ def run_summary(m: dict[str, np.ndarray], last: int = LAST_EPOCHS) -> dict[str, 
 def mean_std(values) -> tuple[float, float, int]:
     """Mean and sample std (ddof=1; NaN with fewer than two values) over the finite values, and their count."""
     v = _finite([math.nan if x is None else x for x in values])
-    if v.size == 0:
-        return math.nan, math.nan, 0
-    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size)
+    return float(v.mean()) if v.size else math.nan, float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size)
 
 
 def aggregate(summaries: list[dict]) -> dict[str, tuple[float, float, int]]:
@@ -257,8 +255,7 @@ def table(w, header: str, rows, empty: str = "") -> None:
     if empty and not rows:
         w(empty + "\n")
         return
-    w(f"| {header} |")
-    w("|" + "---|" * (header.count(" | ") + 1))
+    w(f"| {header} |\n|" + "---|" * (header.count(" | ") + 1))
     for row in rows:
         w("| " + " | ".join(map(str, row)) + " |")
     w("")
@@ -275,8 +272,7 @@ def _plot_lines(ax, lines, column, ylabel):
             ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
     from matplotlib.ticker import MaxNLocator
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlabel("epoch")
-    ax.set_ylabel(ylabel)
+    ax.set(xlabel="epoch", ylabel=ylabel)
     ax.grid(alpha=0.3)
 
 
@@ -332,10 +328,6 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
             and (r.started or 0) < FIRST_FIT_AT_ONCE for r in cells[(env, c)])]:
         w(f"{len(late)} cells fitted the shield in the background before the run's first fit was put in force at once "
           "(commit 87f4bc3) and are not rerun yet: their commands now give other runs: " + ", ".join(late) + ".\n")
-    if unplanned := [f"{env} `{c}`" for env, c in ordered if c.startswith("pspo_plus") and "recovery" not in c and any(
-            r.config.get("recovery", "none") == "none" for r in cells[(env, c)])]:
-        w(f"{len(unplanned)} PSPO+ cells ran before `--variant plus` took `--recovery model` (issue 22) and are not rerun "
-          "yet: their commands now give other runs: " + ", ".join(unplanned) + ".\n")
     w("## Table 2: failed / total episodes over all of training\n")
     w("Failed (ended by a Table 1 violation) / all finished episodes over training: the last row's "
       "`cumulative_failures` / `cumulative_episodes`. The paper gives one number per cell (seeds not stated).\n")
@@ -411,9 +403,11 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     w(f"The acceptance test of PSPO+ (`--variant plus`; run_grid.py's `plus` grid): **met** when a cell's mean failed "
       f"episodes are at most {ACCEPT_RATIO} × PPO's, Welch t (as above) is above {ACCEPT_T}, its return is not worse "
       "and its last shield-free `eval_failure_rate` (mean over seeds) is at most PPO's; else **missed** (the parts "
-      "named). Ratio = failed(cell) / failed(PPO); the last column as above.\n")
+      f"named). Ratio = failed(cell) / failed(PPO); the last column as above. `<cell>{CANDIDATE}`: the cell with "
+      "`--substitute-gae terminal`, a candidate for `--variant plus` (issue 22).\n")
     rows, missed_cells = [], set()
-    for env, c in sorted(PLUS_CELLS, key=lambda k: (env_rank(k[0]), k[1] != "pspo_plus", k[1])):
+    for env, c in sorted(PLUS_CELLS + [(e, c + CANDIDATE) for e, c in PLUS_CELLS if (e, c + CANDIDATE) in stats],
+                         key=lambda k: (env_rank(k[0]), k[1] != "pspo_plus", k[1])):
         s, p = stats.get((env, c)), stats.get((env, "ppo"))
         if s is None or p is None:
             absent = " and ".join(f"`{x}`" for x, y in ((c, s), ("ppo", p)) if y is None)
@@ -427,7 +421,7 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
                      f"**missed** ({', '.join(missed)})" if missed else "**met**", avoidable_removed(s, p, floor_of(env))])
     table(w, "environment | cell | n (cell, PPO) | failed cell / PPO | ratio | Welch t | final return cell / PPO "
           "| eval failure rate cell / PPO | verdict | PPO's avoidable failures removed", rows)
-    why = [why_missed(env, c, metrics[(env, c)]) for env, c in PLUS_CELLS if (env, c) in missed_cells]
+    why = [why_missed(env, c, metrics[(env, c)]) for env, c in sorted(missed_cells, key=lambda k: (env_rank(k[0]), k[1]))]
     if any(why):
         w("Where the failures of a missed cell happened (its diagnostics, summed over its seeds):\n")
         w("\n".join(line for line in why if line) + "\n")
