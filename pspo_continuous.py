@@ -107,7 +107,7 @@ class Args:
     substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
-    failure pi was saved from, as PPO's failures do. Default: the variant's"""
+    failure pi was saved from, as PPO's failures do. Default: the variant's (paper and plus: continue)"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
