@@ -42,7 +42,7 @@ VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "discrete_shield": "relabel", "distill_ub_weight": "once",
               "epsilon": None, "recovery": "none", "substitute_gae": "continue"},  # epsilon None: Table 1's
     "plus": {"substitute_update": "penalty", "label_horizon": 10, "discrete_shield": "binary",
-             "distill_ub_weight": "multiplicity", "epsilon": 0.6, "recovery": "model", "substitute_gae": "continue"},
+             "distill_ub_weight": "multiplicity", "epsilon": 0.6, "recovery": "model", "substitute_gae": "terminal"},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -99,7 +99,7 @@ class Args:
     substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
-    failure pi was saved from, as PPO's failures do. Default: the variant's (paper and plus: continue)"""
+    failure pi was saved from, as PPO's failures do. Default: the variant's (paper: continue, plus: terminal)"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -222,7 +222,7 @@ def validate(args: Args):
             raise ArgumentError(f"--shield-init: {e}")
     require(args.substitute_gae == "continue" or args.substitute_update != "paper",
             "--substitute-gae terminal ends pi's episode in the proposal's failure: with --substitute-update "
-            "penalty or drop (the variant plus sets penalty), not paper, which would train the executed action on it")
+            "penalty or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
     refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
     if args.evaluate is None:

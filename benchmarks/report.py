@@ -40,8 +40,8 @@ SCREEN_LAST_EPOCHS = 5  # the same for the short screening runs
 ACCEPT_RATIO, ACCEPT_T = 0.5, 2.3
 # The cell-name suffix of the flags that reproduce runs made with the shield defaults before issue 23.
 OLD_DEFAULTS = "_" + flags_tag(("--shield-memory", "20000", "--shield-fit", "paper"))
-NO_RECOVERY = "_" + flags_tag(("--recovery", "none"))  # PSPO+ before --variant plus took --recovery model
-CANDIDATE = "_" + flags_tag(("--substitute-gae", "terminal"))  # a PSPO+ cell with the option screened for plus
+PREVIOUS = "_" + flags_tag(("--substitute-gae", "continue"))  # PSPO+ before plus took --substitute-gae terminal
+NO_RECOVERY = "_" + flags_tag(("--recovery", "none", "--substitute-gae", "continue"))  # and --recovery model
 # When the run's first background fit began to be in force at once (commit 87f4bc3; unix time, as run names end).
 FIRST_FIT_AT_ONCE = 1797583058
 PLUS_CELLS = [(e, cell_name(a, f)) for a, e, f in GRIDS["plus"]]  # (env, cell) the acceptance test is run on
@@ -403,11 +403,11 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     w(f"The acceptance test of PSPO+ (`--variant plus`; run_grid.py's `plus` grid): **met** when a cell's mean failed "
       f"episodes are at most {ACCEPT_RATIO} × PPO's, Welch t (as above) is above {ACCEPT_T}, its return is not worse "
       "and its last shield-free `eval_failure_rate` (mean over seeds) is at most PPO's; else **missed** (the parts "
-      f"named). Ratio = failed(cell) / failed(PPO); the last column as above. `<cell>{CANDIDATE}`: the cell with "
-      "`--substitute-gae terminal`, a candidate for `--variant plus` (issue 22).\n")
+      f"named). Ratio = failed(cell) / failed(PPO); the last column as above. `<cell>{PREVIOUS}`: the cell before "
+      "`--variant plus` took `--substitute-gae terminal` (issue 22).\n")
     rows, missed_cells = [], set()
-    for env, c in sorted(PLUS_CELLS + [(e, c + CANDIDATE) for e, c in PLUS_CELLS if (e, c + CANDIDATE) in stats],
-                         key=lambda k: (env_rank(k[0]), k[1] != "pspo_plus", k[1])):
+    for env, c in sorted(PLUS_CELLS + [(e, c + PREVIOUS) for e, c in PLUS_CELLS if (e, c + PREVIOUS) in stats],
+                         key=lambda k: (env_rank(k[0]), k[1].removesuffix(PREVIOUS) != "pspo_plus", k[1])):
         s, p = stats.get((env, c)), stats.get((env, "ppo"))
         if s is None or p is None:
             absent = " and ".join(f"`{x}`" for x, y in ((c, s), ("ppo", p)) if y is None)
@@ -436,7 +436,7 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
           "--shield-fit background`); before issue 23, on 20000 rows, each fit in force at once. Each cell rerun with "
           f"the new defaults beside its runs with the old ones (`<cell>{OLD_DEFAULTS}`, the flags that reproduce "
           f"them; PSPO+ cells: `<cell>{OLD_DEFAULTS}{NO_RECOVERY}`, also before `--variant plus` took `--recovery "
-          "model`). Welch t as above, the old runs in PPO's place: negative means more failures with the new defaults.\n")
+          "model` and `--substitute-gae terminal`). Welch t as above, the old runs in PPO's place: negative means more failures with the new defaults.\n")
         rows = []
         for env, c in before:
             s, old = stats[(env, c)], stats[(env, older[(env, c)])]

@@ -285,6 +285,11 @@ def test_substitute_gae_terminal_is_refused_with_the_paper_substitute_update(mod
     with pytest.raises(ArgumentError, match="not paper") as e:
         parse(module.Args, script, module.validate, ["--substitute-gae", "terminal", "--output-dir", str(tmp_path / "a")])
     assert "\n" not in str(e.value) and not (tmp_path / "a").exists()
-    ok = parse(module.Args, script, module.validate, ["--variant", "plus", "--substitute-gae", "terminal",
-                                                      "--output-dir", str(tmp_path / "b")])[0]
-    assert (ok.substitute_gae, ok.substitute_update) == ("terminal", "penalty")
+    ok = parse(module.Args, script, module.validate, ["--variant", "plus", "--output-dir", str(tmp_path / "b")])[0]
+    assert (ok.substitute_gae, ok.substitute_update) == ("terminal", "penalty")  # plus' own combination
+    with pytest.raises(ArgumentError, match="--substitute-gae continue"):  # plus with the paper's substitute update
+        parse(module.Args, script, module.validate, ["--variant", "plus", "--substitute-update", "paper",
+                                                     "--output-dir", str(tmp_path / "c")])
+    ok = parse(module.Args, script, module.validate, ["--variant", "plus", "--substitute-update", "paper",
+                                                      "--substitute-gae", "continue", "--output-dir", str(tmp_path / "d")])[0]
+    assert (ok.substitute_gae, ok.substitute_update) == ("continue", "paper")
