@@ -435,8 +435,8 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         w("The scripts fit the shield on a 5000-row safe reservoir, on another thread (`--shield-memory 5000 "
           "--shield-fit background`); before issue 23, on 20000 rows, each fit in force at once. Each cell rerun with "
           f"the new defaults beside its runs with the old ones (`<cell>{OLD_DEFAULTS}`, the flags that reproduce "
-          f"them; PSPO+ cells: `<cell>{OLD_DEFAULTS}{NO_RECOVERY}`, also before `--variant plus` took `--recovery "
-          "model` and `--substitute-gae terminal`). Welch t as above, the old runs in PPO's place: negative means more failures with the new defaults.\n")
+          f"them; PSPO+ cells: `<cell>{OLD_DEFAULTS}{NO_RECOVERY}`, also before plus took `--recovery model` and "
+          "`--substitute-gae terminal`). Welch t as above, the old runs in PPO's place: negative, more failures now.\n")
         rows = []
         for env, c in before:
             s, old = stats[(env, c)], stats[(env, older[(env, c)])]
