@@ -221,7 +221,7 @@ def validate(args: Args):
         except ValueError as e:
             raise ArgumentError(f"--shield-init: {e}")
     require(args.substitute_gae == "continue" or args.substitute_update != "paper",
-            "--substitute-gae terminal ends pi's episode in the proposal's failure: with --substitute-update "
+            "--substitute-gae terminal (plus' default) ends pi's episode in the proposal's failure: with --substitute-update "
             "penalty or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
     refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
