@@ -611,10 +611,10 @@ def main(argv=None) -> int:
     p.add_argument("--root", default="results/runs", help="the runner's --root (default: results/runs)")
     p.add_argument("--out", default="results/README.md",
                    help="the markdown file to write; the figures go beside it (default: results/README.md)")
-    p.add_argument("--screen-root", help="the screening runs' root (default: results/screen if it exists)")
+    p.add_argument("--screen-root", help="the screening runs' root (default: results/screen, if it exists, with the default --root)")
     args = p.parse_args(argv)
     command = shlex.join(["python", "benchmarks/report.py", *argv])
-    screen = args.screen_root or ("results/screen" if os.path.isdir("results/screen") else None)
+    screen = args.screen_root or ("results/screen" if os.path.isdir("results/screen") and args.root == "results/runs" else None)
     from shield.runs import ArgumentError, check_output_file
     try:
         for flag, path in (("--root", args.root), ("--screen-root", screen)):

@@ -494,3 +494,18 @@ def test_report_screening_runs_by_hand(tmp_path, capsys):
     capsys.readouterr()
     assert report.main(["--root", root, "--out", out, "--screen-root", str(tmp_path / "nowhere")]) == 2
     assert capsys.readouterr().err.startswith("error: --screen-root")
+
+
+def test_report_default_screen_root_only_with_the_default_root(tmp_path, monkeypatch):
+    # results/screen belongs to results/runs: a report of another root (a replication) does not take it in
+    monkeypatch.chdir(tmp_path)
+    rows = linear_rows(3, 6, 1.0)
+    for root in ("results/runs", "replication"):
+        make_cell(root, "CartPole-v1", "ppo", [rows])
+    make_cell("results/screen", "CartPole-v1", "pspo_plus_x", [rows])
+    assert report.main(["--out", "a/README.md"]) == 0
+    assert "## Screening runs" in open("a/README.md").read()
+    assert report.main(["--root", "replication", "--out", "b/README.md"]) == 0
+    assert "## Screening runs" not in open("b/README.md").read()
+    assert report.main(["--root", "replication", "--out", "c/README.md", "--screen-root", "results/screen"]) == 0
+    assert "## Screening runs" in open("c/README.md").read()
