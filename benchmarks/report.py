@@ -614,7 +614,7 @@ def main(argv=None) -> int:
     p.add_argument("--screen-root", help="the screening runs' root (default: results/screen, if it exists, with the default --root)")
     args = p.parse_args(argv)
     command = shlex.join(["python", "benchmarks/report.py", *argv])
-    screen = args.screen_root or ("results/screen" if os.path.isdir("results/screen") and args.root == "results/runs" else None)
+    screen = args.screen_root or ("results/screen" if os.path.isdir("results/screen") and args.root == p.get_default("root") else None)
     from shield.runs import ArgumentError, check_output_file
     try:
         for flag, path in (("--root", args.root), ("--screen-root", screen)):
