@@ -41,7 +41,7 @@ from flax.training.train_state import TrainState
 
 from shield import (AdaptiveShield, EnvSpecError, evaluate_episodes, failures_after, forest_predict,
                     load_initial_shield, make_vector_env, resolve_env, step_outcome)
-from shield.recovery import HORIZON, DynamicsModel, recover, recovery_refusal
+from shield.recovery import DynamicsModel, recover, recovery_refusal
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
                          require, to_host)
@@ -104,9 +104,6 @@ class Args:
     this run's transitions checks the action about to run followed by pi's greedy actions, and where that
     path is predicted to break the constraint, the first action of a sequence predicted to stay safe
     longer runs instead (shield/recovery.py). Default: the variant's (paper: none, plus: model)"""
-    recovery_trigger: int = HORIZON
-    """--recovery model: plan where pi's checked path is predicted to break within this many steps, 1 to the
-    model's horizon of 50 (the path is checked over all 50 either way)"""
     substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
@@ -240,7 +237,6 @@ def validate(args: Args):
     require(args.substitute_gae == "continue" or args.substitute_update != "paper",
             "--substitute-gae terminal (plus' default) ends pi's episode in the proposal's failure: with --substitute-update "
             "penalty or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
-    require(1 <= args.recovery_trigger <= HORIZON, f"--recovery-trigger must be in [1, {HORIZON}], got {args.recovery_trigger}")
     refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
     if args.evaluate is None:
@@ -319,8 +315,8 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
     rows only when one of them is blocked (the answer is the same, and the query is ~K times
     cheaper on the steps where nothing is blocked, which are most of them). `greedy_first`
     (--evaluate --eval-shield): the first candidate is the mean action. beyond the paper (--recovery model):
-    `recovery` = (dynamics model arrays, EnvSpec, pi's greedy action of an observation, --recovery-trigger):
-    where the model predicts the executed action's path breaks the constraint, the planner's action may run.
+    `recovery` = (dynamics model arrays, EnvSpec, pi's greedy action of an observation): where the model
+    predicts the executed action's path breaks the constraint, the recovery planner's action may run.
 
     Returns
       sampled    (E, A)    the chosen candidate as sampled (unclipped): EB stores it for PPO;
@@ -351,9 +347,9 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
     sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
     executed = jnp.take_along_axis(clipped, idx[:, None, None], axis=1)[:, 0]
     if recovery is not None:
-        dynamics, spec, greedy, trigger = recovery
+        dynamics, spec, greedy = recovery
         executed, planned = recover(dynamics, obs, candidates, executed, jax.random.fold_in(key, 1), spec, greedy,
-                                    low=low, high=high, trigger=trigger)
+                                    low=low, high=high)
         sampled = jnp.where(planned[:, None], executed, sampled)  # the planner's action is its own sample
     return sampled, executed, gaussian_log_prob(mean, log_std, sampled), candidates, blocked, fallback
 
@@ -497,7 +493,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         key, sub = jax.random.split(key)
         sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
             mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield,
-            recovery=(dynamics, spec, lambda s: jnp.clip(actor.apply(actor_params, s)[0], low, high), args.recovery_trigger)
+            recovery=(dynamics, spec, lambda s: jnp.clip(actor.apply(actor_params, s)[0], low, high))
             if args.recovery == "model" else None)
         return sampled, executed, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 

@@ -29,7 +29,7 @@ from flax.training.train_state import TrainState
 
 from shield import (AdaptiveShield, EnvSpecError, all_action_rows, evaluate_episodes, failures_after, forest_predict,
                     load_initial_shield, make_vector_env, resolve_env, step_outcome)
-from shield.recovery import HORIZON, DynamicsModel, recover, recovery_refusal
+from shield.recovery import DynamicsModel, recover, recovery_refusal
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
                          require, to_host)
@@ -96,9 +96,6 @@ class Args:
     this run's transitions checks the action about to run followed by pi's greedy actions, and where that
     path is predicted to break the constraint, the first action of a sequence predicted to stay safe
     longer runs instead (shield/recovery.py). Default: the variant's (paper: none, plus: model)"""
-    recovery_trigger: int = HORIZON
-    """--recovery model: plan where pi's checked path is predicted to break within this many steps, 1 to the
-    model's horizon of 50 (the path is checked over all 50 either way)"""
     substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
@@ -226,7 +223,6 @@ def validate(args: Args):
     require(args.substitute_gae == "continue" or args.substitute_update != "paper",
             "--substitute-gae terminal (plus' default) ends pi's episode in the proposal's failure: with --substitute-update "
             "penalty or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
-    require(1 <= args.recovery_trigger <= HORIZON, f"--recovery-trigger must be in [1, {HORIZON}], got {args.recovery_trigger}")
     refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
     if args.evaluate is None:
@@ -425,8 +421,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         action = jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0]
         if args.recovery == "model":  # beyond the paper: where pi's predicted path breaks, the planner's action
             greedy = lambda s: jnp.argmax(actor.apply(actor_params, s), axis=-1)
-            action, _ = recover(dynamics, obs, candidates, action, jax.random.fold_in(sub, 1), spec, greedy, n_actions,
-                                trigger=args.recovery_trigger)
+            action, _ = recover(dynamics, obs, candidates, action, jax.random.fold_in(sub, 1), spec, greedy, n_actions)
         logp, _ = log_prob_entropy(logits, action)
         return action, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 

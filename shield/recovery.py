@@ -138,15 +138,14 @@ def path_safe_steps(arrays, obs, first, policy, spec, n_actions=None):
     return jax.lax.scan(step, init, None, length=HORIZON)[0][3]
 
 
-def recover(arrays, obs, candidates, executed, key, spec, policy, n_actions=None, low=None, high=None,
-            trigger=HORIZON):
+def recover(arrays, obs, candidates, executed, key, spec, policy, n_actions=None, low=None, high=None):
     """`executed` (E[, A]) with the planner's action in the rows it improves, and the mask of those rows.
-    The model checks every env's path (`executed`, then `policy`) over HORIZON steps; every env whose path
-    breaks the constraint within `trigger` steps is planned for, and a plan replaces `executed` only where
-    it is predicted safe for longer. The planner runs only on the steps where some env's path breaks, and
+    The model checks every env's path (`executed`, then `policy`); every env whose path breaks the
+    constraint within HORIZON steps is planned for, and a plan replaces `executed` only where it is
+    predicted safe for longer. The planner runs only on the steps where some env's path breaks, and
     not before the model's first fit."""
     n_path = path_safe_steps(arrays, obs, executed, policy, spec, n_actions)
-    breaks = (n_path < trigger) & arrays["ready"]
+    breaks = (n_path < HORIZON) & arrays["ready"]
     # the executed action leads the candidates, so its own path is sequence 0 and wins every tie
     led = candidates.at[:, 0].set(executed)
 

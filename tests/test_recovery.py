@@ -181,36 +181,6 @@ def test_dynamics_model_keeps_the_latest_transitions_within_episodes_and_learns_
     np.testing.assert_array_equal(model.x[:wrapped], model.x[pairs - wrapped:pairs])
 
 
-def push(s):  # pi pushes right everywhere
-    return jnp.zeros(s.shape[:-1], jnp.int32)
-
-
-def test_the_trigger_plans_only_where_the_path_breaks_within_it():
-    model, key = line_model(), jax.random.PRNGKey(0)
-    x = jnp.array([[0.12], [-0.17]])  # pushed right by 0.05 a step: 0.17, 0.22; -0.17 + 0.05 * 7 = 0.18, then 0.23
-    executed = jnp.zeros(2, jnp.int32)
-    np.testing.assert_array_equal(path_safe_steps(model, x, executed, spec=LINE, policy=push, n_actions=3), [1, 7])
-    candidates = jnp.zeros((2, 10), jnp.int32)
-    for trigger, expected in ((recovery.HORIZON, [True, True]), (8, [True, True]), (7, [True, False]),
-                              (2, [True, False]), (1, [False, False])):  # planned where n_path < trigger
-        action, planned = recover(model, x, candidates, executed, key, spec=LINE, policy=push, n_actions=3,
-                                  trigger=trigger)
-        np.testing.assert_array_equal(planned, expected)
-        np.testing.assert_array_equal(np.asarray(action) != 0, expected)  # a hold or a push left where planned
-
-
-@pytest.mark.parametrize("module,script,env", [(pd, "pspo_discrete", "LunarLander-v2"),
-                                               (pc, "pspo_continuous", "LunarLanderContinuous-v2")])
-def test_a_recovery_trigger_outside_the_horizon_is_refused(module, script, env, tmp_path):
-    args = ["--env-id", env, "--variant", "plus", "--output-dir", str(tmp_path / "runs")]
-    assert parse(module.Args, script, module.validate, args)[0].recovery_trigger == recovery.HORIZON
-    assert parse(module.Args, script, module.validate, args + ["--recovery-trigger", "20"])[0].recovery_trigger == 20
-    for bad in ("0", str(recovery.HORIZON + 1)):
-        with pytest.raises(ArgumentError, match=r"--recovery-trigger must be in \[1, 50\]"):
-            parse(module.Args, script, module.validate, args + ["--recovery-trigger", bad])
-    assert not (tmp_path / "runs").exists()
-
-
 @pytest.mark.parametrize("module,script,env", [(pd, "pspo_discrete", "LunarLander-v2"),
                                                (pc, "pspo_continuous", "LunarLanderContinuous-v2")])
 def test_recovery_is_refused_without_a_shield(module, script, env, tmp_path):
