@@ -40,9 +40,11 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 # combination chosen from the screening in results/README.md, the same on every environment.
 VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "discrete_shield": "relabel", "distill_ub_weight": "once",
-              "epsilon": None, "recovery": "none", "substitute_gae": "continue"},  # epsilon None: Table 1's
+              "epsilon": None, "recovery": "none", "substitute_gae": "continue",  # epsilon None: Table 1's
+              "ent_coef": 0.01},
     "plus": {"substitute_update": "penalty", "label_horizon": 10, "discrete_shield": "binary",
-             "distill_ub_weight": "multiplicity", "epsilon": 0.6, "recovery": "model", "substitute_gae": "terminal"},
+             "distill_ub_weight": "multiplicity", "epsilon": 0.6, "recovery": "model", "substitute_gae": "terminal",
+             "ent_coef": 0.004},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -116,8 +118,9 @@ class Args:
     """minibatches per pass (policy, aux and distillation phases)"""
     clip_coef: float = 0.2
     """PPO clipping range"""
-    ent_coef: float = 0.01
-    """entropy bonus beta_s (policy and aux phases)"""
+    ent_coef: Annotated[Optional[float], DESCRIBED] = None
+    """entropy bonus beta_s (policy and aux phases). Default: the variant's (paper: 0.01; plus: 0.004, because
+    its substitution penalties, each pushing a likely proposal down, hold pi's entropy up: README)"""
     max_grad_norm: float = 0.5
     """global gradient-norm clip"""
     hidden: int = 64

@@ -194,6 +194,7 @@ def test_variant_sets_its_options_and_explicit_flags_override(module, script, en
     paper = parse(module.Args, script, module.validate, ["--env-id", env, "--output-dir", str(tmp_path)])[0]
     assert (paper.substitute_update, paper.label_horizon, paper.distill_ub_weight) == ("paper", 1, "once")
     assert paper.epsilon == (0.85 if env == "LunarLander-v2" else 1.0)  # Table 1
+    assert paper.ent_coef == (0.01 if env == "LunarLander-v2" else 0.0)  # the PPO baselines' bonus, unchanged
     plus = parse(module.Args, script, module.validate, ["--env-id", env, "--variant", "plus", "--output-dir", str(tmp_path)])[0]
     for name, value in module.VARIANTS["plus"].items():
         assert getattr(plus, name) == value
