@@ -89,12 +89,10 @@ class Args:
     (README). Options given explicitly override the variant's values"""
 
     # beyond the paper: each option defaults to its variant's value (paper: the first choice listed)
-    substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty", "penalty-mean"]], DESCRIBED] = None
+    substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty"]], DESCRIBED] = None
     """PPO on a step where the first candidate was blocked and a later one executed: 'paper' trains on it as a
     sample of pi; 'drop' leaves it out of the policy loss (the critic keeps it); 'penalty' trains the blocked
-    first candidate instead, as a one-step terminal with return PENALTY (Recovery RL); 'penalty-mean' as
-    'penalty', but that row's gradient reaches only the mean: pushing down a proposal within one std of the
-    mean widens pi, and hundreds of them an epoch can hold the log-std up (README). Default: the variant's"""
+    first candidate instead, as a one-step terminal with return PENALTY (Recovery RL). Default: the variant's"""
     label_horizon: Annotated[Optional[int], DESCRIBED] = None
     """the shield labels the H executed steps that end in a failure unsafe (1: the paper's one-step label).
     Default: the variant's"""
@@ -404,20 +402,13 @@ def substitute_batch(batch, mode, proposal_logp=None):
     Advantages are normalised over the rows the loss keeps. Returns the policy phase's batch + `mask`."""
     sub = batch["substituted"]
     adv, mask = batch["adv"], (1.0 - sub) if mode == "drop" else jnp.ones_like(sub)
-    if mode.startswith("penalty"):
+    if mode == "penalty":
         batch = dict(batch, actions=jnp.where(sub[:, None] > 0, batch["proposal"], batch["actions"]),
                      logp=jnp.where(sub > 0, proposal_logp, batch["logp"]))
         adv = jnp.where(sub > 0, batch["penalty"] - batch["values"], adv)
     mean = masked_mean(adv, mask)
     adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
-    return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask} \
-        | ({"penalised": sub} if mode == "penalty-mean" else {})
-
-
-def penalised_log_prob(mean, log_std, actions, penalised, logp):
-    """beyond the paper (--substitute-update penalty-mean): `logp` = log pi(actions | s), with the `penalised` rows'
-    gradient reaching only the mean, not the log-std."""
-    return jnp.where(penalised > 0, gaussian_log_prob(mean, jax.lax.stop_gradient(log_std), actions), logp)
+    return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask}
 
 
 def minibatch_scan(state, data, key, epochs, num_minibatches, step):
@@ -513,8 +504,6 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
             def actor_loss(params):
                 logp, ent = log_prob_entropy(params, mb["obs"], mb["actions"])
-                if "penalised" in mb:  # beyond the paper (penalty-mean): the penalty rows leave the log-std alone
-                    logp = penalised_log_prob(*actor.apply(params, mb["obs"]), mb["actions"], mb["penalised"], logp)
                 mask = mb["mask"] if "mask" in mb else jnp.ones_like(logp)
                 return ppo_policy_loss(logp, mb["logp"], mb["adv"], ent, mask, args.clip_coef, args.ent_coef)
 
@@ -529,7 +518,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             batch = dict(batch, adv=(batch["adv"] - batch["adv"].mean()) / (batch["adv"].std() + 1e-8))
         else:  # beyond the paper: substituted steps dropped, or replaced by their blocked proposal
             proposal_logp = None
-            if args.substitute_update.startswith("penalty"):
+            if args.substitute_update == "penalty":
                 proposal_logp, _ = log_prob_entropy(actor_state.params, batch["obs"], batch["proposal"])
             batch = substitute_batch(batch, args.substitute_update, proposal_logp)
         (actor_state, critic_state), key, m = minibatch_scan(

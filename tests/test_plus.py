@@ -2,7 +2,6 @@
 labels, the binary discrete shield's features and probabilities, which rows enter the PPO loss, the
 fallback choice, the diagnostics, and how --variant resolves against explicit flags."""
 
-import jax
 import numpy as np
 import jax.numpy as jnp
 import pytest
@@ -158,28 +157,6 @@ def test_penalty_trains_the_blocked_proposal_with_penalty_minus_value(module, di
     np.testing.assert_allclose(out["logp"], [-0.1, -6.0, -0.3, -8.0])
     raw = np.array([1.0, -10.0 - 4.0, 3.0, -10.0 - 8.0])
     np.testing.assert_allclose(out["adv"], (raw - raw.mean()) / raw.std(), atol=1e-6)
-
-
-def test_penalty_mean_marks_the_penalised_rows_and_their_gradient_leaves_the_log_std_alone():
-    b = _batch(False)
-    out = pc.substitute_batch(b, "penalty-mean", jnp.array([-5.0, -6.0, -7.0, -8.0]))
-    same = pc.substitute_batch(b, "penalty", jnp.array([-5.0, -6.0, -7.0, -8.0]))
-    for k in same:  # the batch of 'penalty', plus the marks
-        np.testing.assert_array_equal(out[k], same[k])
-    np.testing.assert_array_equal(out["penalised"], [0, 1, 0, 1])
-    assert "penalised" not in same
-    # N(0, 1) in one dimension at a = 0.5: d logp / d mean = a = 0.5, d logp / d log_std = a^2 - 1 = -0.75
-    mean, log_std, a = jnp.zeros((2, 1)), jnp.zeros((2, 1)), jnp.full((2, 1), 0.5)
-    penalised = jnp.array([0.0, 1.0])
-
-    def total(mean, log_std):
-        return pc.penalised_log_prob(mean, log_std, a, penalised, pc.gaussian_log_prob(mean, log_std, a)).sum()
-
-    d_mean, d_log_std = jax.grad(total, argnums=(0, 1))(mean, log_std)
-    np.testing.assert_allclose(d_mean[:, 0], [0.5, 0.5], atol=1e-6)
-    np.testing.assert_allclose(d_log_std[:, 0], [-0.75, 0.0], atol=1e-6)
-    np.testing.assert_allclose(pc.penalised_log_prob(mean, log_std, a, penalised, pc.gaussian_log_prob(mean, log_std, a)),
-                               -0.125 - 0.5 * np.log(2 * np.pi), atol=1e-6)
 
 
 # -- the fallback and the diagnostics ----------------------------------------------------------------
