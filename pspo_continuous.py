@@ -108,6 +108,10 @@ class Args:
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
     failure pi was saved from, as PPO's failures do. Default: the variant's (paper: continue, plus: terminal)"""
+    penalty_std_weight: float = 1.0
+    """share of the 'penalty' rows' gradient that reaches the log-std, one parameter for every state (0: they
+    train the mean only). Pushing down a proposal drawn near the mean widens pi everywhere, and a lander that
+    keeps firing never comes to rest (README, Results). Screened on LunarLanderContinuous; plus keeps 1"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -227,6 +231,7 @@ def validate(args: Args):
         require(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive")
     require(args.ent_coef >= 0, "--ent-coef must be >= 0")
     require(np.isfinite(args.penalty), f"--penalty must be finite, got {args.penalty}")
+    require(0.0 <= args.penalty_std_weight <= 1.0, f"--penalty-std-weight must be in [0, 1], got {args.penalty_std_weight}")
     require(-10.0 <= args.init_log_std <= 2.0, f"--init-log-std must be in [-10, 2], got {args.init_log_std}")
     if args.shield_init is not None and args.evaluate is None and args.resume is None:  # main() reads it again
         require(args.shield, "--shield-init starts the shield: not with --no-shield")
@@ -394,6 +399,16 @@ def end_at_substitutes(rewards, terminated, dones, substituted, penalty):
             np.maximum(dones, substituted))
 
 
+def penalty_rows_log_prob(mean, log_std, actions, penalty_rows, log_std_weight):
+    """log pi(actions) and the entropy of PPO's rows, as gaussian_log_prob and gaussian_entropy; beyond the paper
+    (--penalty-std-weight): on `penalty_rows` (1) the gradient that reaches `log_std` scaled by `log_std_weight`,
+    the values unchanged. The mean's gradient is untouched."""
+    if log_std_weight != 1.0 and penalty_rows is not None:
+        fixed = jax.lax.stop_gradient(log_std)
+        log_std = jnp.where(penalty_rows[..., None] > 0, fixed + log_std_weight * (log_std - fixed), log_std)
+    return gaussian_log_prob(mean, log_std, actions), gaussian_entropy(log_std)
+
+
 def substitute_batch(batch, mode, proposal_logp=None):
     """beyond the paper: the PPO batch with its substituted steps (a later candidate than the first was
     executed, `batch["substituted"]` = 1) treated per `mode`. 'drop': masked out of the policy loss;
@@ -408,7 +423,8 @@ def substitute_batch(batch, mode, proposal_logp=None):
         adv = jnp.where(sub > 0, batch["penalty"] - batch["values"], adv)
     mean = masked_mean(adv, mask)
     adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
-    return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask}
+    return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask,
+                                                                          "penalty_rows": sub * (mode == "penalty")}
 
 
 def minibatch_scan(state, data, key, epochs, num_minibatches, step):
@@ -503,7 +519,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             a_s, c_s = states
 
             def actor_loss(params):
-                logp, ent = log_prob_entropy(params, mb["obs"], mb["actions"])
+                logp, ent = penalty_rows_log_prob(*actor.apply(params, mb["obs"]), mb["actions"], mb.get("penalty_rows"),
+                                                  args.penalty_std_weight)
                 mask = mb["mask"] if "mask" in mb else jnp.ones_like(logp)
                 return ppo_policy_loss(logp, mb["logp"], mb["adv"], ent, mask, args.clip_coef, args.ent_coef)
 

@@ -157,6 +157,9 @@ def test_penalty_trains_the_blocked_proposal_with_penalty_minus_value(module, di
     np.testing.assert_allclose(out["logp"], [-0.1, -6.0, -0.3, -8.0])
     raw = np.array([1.0, -10.0 - 4.0, 3.0, -10.0 - 8.0])
     np.testing.assert_allclose(out["adv"], (raw - raw.mean()) / raw.std(), atol=1e-6)
+    if module is pc:  # the rows --penalty-std-weight scales: the proposals only
+        np.testing.assert_array_equal(out["penalty_rows"], [0, 1, 0, 1])
+        np.testing.assert_array_equal(module.substitute_batch(b, "drop")["penalty_rows"], [0, 0, 0, 0])
 
 
 # -- the fallback and the diagnostics ----------------------------------------------------------------
@@ -195,6 +198,8 @@ def test_variant_sets_its_options_and_explicit_flags_override(module, script, en
     assert (paper.substitute_update, paper.label_horizon, paper.distill_ub_weight) == ("paper", 1, "once")
     assert paper.epsilon == (0.85 if env == "LunarLander-v2" else 1.0)  # Table 1
     assert paper.ent_coef == (0.01 if env == "LunarLander-v2" else 0.0)  # the PPO baselines' bonus, unchanged
+    if module is pc:  # every penalty row's gradient reaches the log-std unless asked otherwise
+        assert paper.penalty_std_weight == 1.0
     plus = parse(module.Args, script, module.validate, ["--env-id", env, "--variant", "plus", "--output-dir", str(tmp_path)])[0]
     for name, value in module.VARIANTS["plus"].items():
         assert getattr(plus, name) == value

@@ -77,6 +77,23 @@ def test_actor_log_std_is_state_independent_and_initialised():
     np.testing.assert_allclose(np.asarray(params["params"]["log_std"]), [-0.5, -0.5])
 
 
+def test_penalty_std_weight_scales_only_the_penalty_rows_log_std_gradient():
+    mean, log_std = jnp.array([[0.2, -0.1]] * 3), jnp.array([[-0.5, 0.3]] * 3)
+    actions, rows, w = jnp.array([[1.0, 0.5], [-0.7, 0.4], [0.3, -2.0]]), jnp.array([0.0, 1.0, 0.0]), 0.25
+    f = lambda m, ls: pc.penalty_rows_log_prob(m, ls, actions, rows, w)[0].sum()
+    logp, ent = pc.penalty_rows_log_prob(mean, log_std, actions, rows, w)
+    sigma = np.exp(np.asarray(log_std))
+    z = (np.asarray(actions) - np.asarray(mean)) / sigma
+    np.testing.assert_allclose(logp, stats.norm.logpdf(np.asarray(actions), np.asarray(mean), sigma).sum(-1), rtol=1e-5)
+    np.testing.assert_allclose(ent, stats.norm.entropy(scale=sigma).sum(-1), rtol=1e-5)  # values unchanged
+    g_mean, g_log_std = jax.grad(f, argnums=(0, 1))(mean, log_std)
+    # d log N / d log_std = z^2 - 1 per dimension, scaled by w on the penalty row only; d / d mean = z / sigma
+    np.testing.assert_allclose(g_log_std, (z ** 2 - 1) * np.array([[1.0], [w], [1.0]]), rtol=1e-5)
+    np.testing.assert_allclose(g_mean, z / sigma, rtol=1e-5)
+    g_one = jax.grad(lambda ls: pc.penalty_rows_log_prob(mean, ls, actions, rows, 1.0)[0].sum())(log_std)
+    np.testing.assert_allclose(g_one, z ** 2 - 1, rtol=1e-5)  # weight 1: the paper's gradient
+
+
 # -- candidate selection ---------------------------------------------------------------------------
 
 def test_first_allowed():
@@ -309,6 +326,7 @@ def test_background_fits_take_effect_later_than_the_papers(runs):
 
 @pytest.mark.parametrize("extra,needle", [
     (["--epsilon", "1.5"], "--epsilon"),
+    (["--variant", "plus", "--penalty-std-weight", "-0.1"], "--penalty-std-weight"),
     (["--num-envs", "0"], "--num-envs"),
     (["--env-id", "CartPole-v1"], "has discrete actions: use pspo_discrete.py"),
     (["--env-id", "Foo-v0"], "Foo-v0"),
