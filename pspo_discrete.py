@@ -79,10 +79,12 @@ class Args:
     (README). Options given explicitly override the variant's values"""
 
     # beyond the paper: each option defaults to its variant's value (paper: the first choice listed)
-    substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty"]], DESCRIBED] = None
+    substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty", "both"]], DESCRIBED] = None
     """PPO on a step where the first candidate was blocked and a later one executed: 'paper' trains on it as a
     sample of pi; 'drop' leaves it out of the policy loss (the critic keeps it); 'penalty' trains the blocked
-    first candidate instead, as a one-step terminal with return PENALTY (Recovery RL). Default: the variant's"""
+    first candidate instead, as a one-step terminal with return PENALTY (Recovery RL); 'both' trains the two:
+    the proposal on the penalty and the executed action on the executed path's advantage (GAE 'continue'),
+    what to do besides what not to. Default: the variant's"""
     label_horizon: Annotated[Optional[int], DESCRIBED] = None
     """the shield labels the H executed steps that end in a failure unsafe (1: the paper's one-step label).
     Default: the variant's"""
@@ -319,7 +321,8 @@ def substitute_batch(batch, mode, proposal_logp=None):
     """beyond the paper: the PPO batch with its substituted steps (a later candidate than the first was
     executed, `batch["substituted"]` = 1) treated per `mode`. 'drop': masked out of the policy loss;
     'penalty': the blocked first candidate (`proposal`, log-prob `proposal_logp` under the actor that
-    proposed it) in their place, with advantage PENALTY - V(s), a one-step terminal (Recovery RL).
+    proposed it) in their place, with advantage PENALTY - V(s), a one-step terminal (Recovery RL); 'both':
+    the executed steps, substituted ones on `exec_adv`, with those proposal rows appended (masked elsewhere).
     Advantages are normalised over the rows the loss keeps. Returns the policy phase's batch + `mask`."""
     sub = batch["substituted"]
     adv, mask = batch["adv"], (1.0 - sub) if mode == "drop" else jnp.ones_like(sub)
@@ -327,9 +330,14 @@ def substitute_batch(batch, mode, proposal_logp=None):
         batch = dict(batch, actions=jnp.where(sub > 0, batch["proposal"], batch["actions"]),
                      logp=jnp.where(sub > 0, proposal_logp, batch["logp"]))
         adv = jnp.where(sub > 0, batch["penalty"] - batch["values"], adv)
+    keys = ("obs", "actions", "logp", "returns")
+    if mode == "both":  # 2N rows (a static shape); a proposal row counts only where its step was substituted
+        proposals = dict(batch, actions=batch["proposal"], logp=proposal_logp)
+        adv = jnp.concatenate([jnp.where(sub > 0, batch["exec_adv"], adv), batch["penalty"] - batch["values"]])
+        batch, mask = {k: jnp.concatenate([batch[k], proposals[k]]) for k in keys}, jnp.concatenate([mask, sub])
     mean = masked_mean(adv, mask)
     adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
-    return {k: batch[k] for k in ("obs", "actions", "logp", "returns")} | {"adv": adv, "mask": mask}
+    return {k: batch[k] for k in keys} | {"adv": adv, "mask": mask}
 
 
 def minibatch_scan(state, data, key, epochs, num_minibatches, step):
@@ -449,7 +457,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             batch = dict(batch, adv=(batch["adv"] - batch["adv"].mean()) / (batch["adv"].std() + 1e-8))
         else:  # beyond the paper: substituted steps dropped, or replaced by their blocked proposal
             proposal_logp = None
-            if args.substitute_update == "penalty":
+            if args.substitute_update in ("penalty", "both"):
                 proposal_logp, _ = log_prob_entropy(actor.apply(actor_state.params, batch["obs"]), batch["proposal"])
             batch = substitute_batch(batch, args.substitute_update, proposal_logp)
         (actor_state, critic_state), key, m = minibatch_scan(
@@ -647,11 +655,11 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         next_values = np.concatenate([eb_values[1:], last_values[None]])
         next_values = np.where(eb_dones > 0, eb_next_values, next_values)
         substituted = eb_actions != cand_buf[:, :, 0]  # executed another action than the first candidate
-        rewards, terminated, dones = eb_rewards, eb_terminated, eb_dones
+        gae_of = lambda rewards, term, done: gae_jit(*map(jnp.asarray, (rewards, eb_values, next_values, term, done)))
+        adv, returns = gae_of(eb_rewards, eb_terminated, eb_dones)
+        exec_adv = adv  # the executed path's advantages ('both' trains a substitute on them)
         if args.substitute_gae == "terminal":  # beyond the paper: pi's own episode ended in the proposal's failure
-            rewards, terminated, dones = end_at_substitutes(eb_rewards, eb_terminated, eb_dones, substituted, args.penalty)
-        adv, returns = gae_jit(jnp.asarray(rewards), jnp.asarray(eb_values), jnp.asarray(next_values),
-                               jnp.asarray(terminated), jnp.asarray(dones))
+            adv, returns = gae_of(*end_at_substitutes(eb_rewards, eb_terminated, eb_dones, substituted, args.penalty))
 
         # -- Actor-critic training phase (L29-33) ---------------------------------------------
         flat = lambda x: jnp.asarray(x.reshape(N, *x.shape[2:]))
@@ -659,7 +667,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                  "returns": returns.reshape(N)}
         if args.substitute_update != "paper":
             batch |= {"substituted": flat(substituted.astype(np.float32)), "proposal": flat(cand_buf[:, :, 0]),
-                      "values": flat(eb_values), "penalty": np.float32(args.penalty)}
+                      "values": flat(eb_values), "exec_adv": flat(exec_adv), "penalty": np.float32(args.penalty)}
         actor_state, critic_state, key, (pg_loss, v_loss, entropy, approx_kl, clip_frac) = policy_phase(
             actor_state, critic_state, batch, key)
         guard("policy phase (PPO loss or parameters)", (pg_loss, v_loss), (actor_state.params, critic_state.params))

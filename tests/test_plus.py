@@ -162,6 +162,23 @@ def test_penalty_trains_the_blocked_proposal_with_penalty_minus_value(module, di
         np.testing.assert_array_equal(module.substitute_batch(b, "drop")["penalty_rows"], [0, 0, 0, 0])
 
 
+@pytest.mark.parametrize("module,discrete", [(pd, True), (pc, False)])
+def test_both_trains_the_executed_substitute_and_appends_its_blocked_proposal(module, discrete):
+    b = dict(_batch(discrete), exec_adv=jnp.array([9.0, 7.0, 9.0, -3.0]))  # the executed path's (GAE 'continue')
+    out = module.substitute_batch(b, "both", jnp.array([-5.0, -6.0, -7.0, -8.0]))
+    np.testing.assert_array_equal(out["mask"], [1, 1, 1, 1, 0, 1, 0, 1])  # 2N rows: a proposal only where substituted
+    np.testing.assert_array_equal(out["actions"][:4], b["actions"])  # the executed actions, substitutes too
+    np.testing.assert_array_equal(out["actions"][4:], b["proposal"])
+    np.testing.assert_allclose(out["logp"], [-0.1, -0.2, -0.3, -0.4, -5.0, -6.0, -7.0, -8.0])
+    np.testing.assert_array_equal(out["obs"].shape[0], 8)
+    # by hand: executed rows keep adv, substituted ones take exec_adv; proposal rows PENALTY - V(s) (rows 1, 3)
+    kept = np.array([1.0, 7.0, 3.0, -3.0, -10.0 - 4.0, -10.0 - 8.0])
+    adv = np.asarray(out["adv"])[[0, 1, 2, 3, 5, 7]]
+    np.testing.assert_allclose(adv, (kept - kept.mean()) / kept.std(), atol=1e-6)
+    if module is pc:  # --penalty-std-weight scales the proposal rows
+        np.testing.assert_array_equal(out["penalty_rows"], [0, 0, 0, 0, 0, 1, 0, 1])
+
+
 # -- the fallback and the diagnostics ----------------------------------------------------------------
 @pytest.mark.parametrize("module", [pd, pc])
 def test_first_allowed_executes_the_first_allowed_candidate_and_falls_back_to_the_first(module):
