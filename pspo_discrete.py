@@ -42,7 +42,7 @@ VARIANTS = {
     "paper": {"substitute_update": "paper", "label_horizon": 1, "discrete_shield": "relabel", "distill_ub_weight": "once",
               "epsilon": None, "recovery": "none", "substitute_gae": "continue",  # epsilon None: Table 1's
               "ent_coef": 0.01},
-    "plus": {"substitute_update": "penalty", "label_horizon": 10, "discrete_shield": "binary",
+    "plus": {"substitute_update": "both", "label_horizon": 10, "discrete_shield": "binary",
              "distill_ub_weight": "multiplicity", "epsilon": 0.6, "recovery": "model", "substitute_gae": "terminal",
              "ent_coef": 0.004},
 }
@@ -84,7 +84,7 @@ class Args:
     sample of pi; 'drop' leaves it out of the policy loss (the critic keeps it); 'penalty' trains the blocked
     first candidate instead, as a one-step terminal with return PENALTY (Recovery RL); 'both' trains the two:
     the proposal on the penalty and the executed action on the executed path's advantage (GAE 'continue'),
-    what to do besides what not to. Default: the variant's"""
+    what to do besides what not to. Default: the variant's (paper: paper, plus: both)"""
     label_horizon: Annotated[Optional[int], DESCRIBED] = None
     """the shield labels the H executed steps that end in a failure unsafe (1: the paper's one-step label).
     Default: the variant's"""
@@ -227,7 +227,7 @@ def validate(args: Args):
             raise ArgumentError(f"--shield-init: {e}")
     require(args.substitute_gae == "continue" or args.substitute_update != "paper",
             "--substitute-gae terminal (plus' default) ends pi's episode in the proposal's failure: with --substitute-update "
-            "penalty or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
+            "penalty, both or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
     refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
     if args.evaluate is None:

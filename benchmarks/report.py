@@ -102,7 +102,7 @@ def run_summary(m: dict[str, np.ndarray], last: int = LAST_EPOCHS) -> dict[str, 
 def mean_std(values) -> tuple[float, float, int]:
     """Mean and sample std (ddof=1; NaN with fewer than two values) over the finite values, and their count."""
     v = _finite([math.nan if x is None else x for x in values])
-    return float(v.mean()) if v.size else math.nan, float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size)
+    return math.fsum(v) / v.size if v.size else math.nan, float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size)
 
 
 def aggregate(summaries: list[dict]) -> dict[str, tuple[float, float, int]]:

@@ -309,7 +309,7 @@ def test_substitute_gae_terminal_is_refused_with_the_paper_substitute_update(mod
         parse(module.Args, script, module.validate, ["--substitute-gae", "terminal", "--output-dir", str(tmp_path / "a")])
     assert "\n" not in str(e.value) and not (tmp_path / "a").exists()
     ok = parse(module.Args, script, module.validate, ["--variant", "plus", "--output-dir", str(tmp_path / "b")])[0]
-    assert (ok.substitute_gae, ok.substitute_update) == ("terminal", "penalty")  # plus' own combination
+    assert (ok.substitute_gae, ok.substitute_update) == ("terminal", {pd: "both", pc: "penalty"}[module])  # plus' own
     with pytest.raises(ArgumentError, match="--substitute-gae continue"):  # plus with the paper's substitute update
         parse(module.Args, script, module.validate, ["--variant", "plus", "--substitute-update", "paper",
                                                      "--output-dir", str(tmp_path / "c")])

@@ -149,7 +149,7 @@ def check_metrics(rows, epochs, steps):
 
 
 @pytest.mark.parametrize("env_id,extra", [("LunarLander-v2", []),  # CartPole at --epsilon 0.5: the test below
-                                          ("CartPole-v1", ["--variant", "plus", "--substitute-update", "penalty"])])
+                                          ("CartPole-v1", ["--variant", "plus"])])  # plus: --substitute-update both
 def test_smoke_run_writes_metrics_and_artifacts(tmp_path, env_id, extra):
     proc, out = run_script(tmp_path, "--env-id", env_id, *extra)
     assert proc.returncode == 0, proc.stderr
