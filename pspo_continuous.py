@@ -751,10 +751,10 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         next_values = np.where(eb_dones > 0, eb_next_values, next_values)
         substituted = (eb_actions != cand_buf[:, :, 0]).any(axis=2)  # executed another than the first candidate
         gae_of = lambda rewards, term, done: gae_jit(*map(jnp.asarray, (rewards, eb_values, next_values, term, done)))
-        adv, returns = gae_of(eb_rewards, eb_terminated, eb_dones)
-        exec_adv = adv  # the executed path's advantages ('both' trains a substitute on them)
-        if args.substitute_gae == "terminal":  # beyond the paper: pi's own episode ended in the proposal's failure
-            adv, returns = gae_of(*end_at_substitutes(eb_rewards, eb_terminated, eb_dones, substituted, args.penalty))
+        executed, terminal = (eb_rewards, eb_terminated, eb_dones), args.substitute_gae == "terminal"
+        # beyond the paper ('terminal'): pi's own episode ended in the proposal's failure at each substituted step
+        adv, returns = gae_of(*(end_at_substitutes(*executed, substituted, args.penalty) if terminal else executed))
+        exec_adv = gae_of(*executed)[0] if terminal and args.substitute_update == "both" else adv  # 'both': the executed path's
 
         # -- Actor-critic training phase (L29-33) ---------------------------------------------
         flat = lambda x: jnp.asarray(x.reshape(N, *x.shape[2:]))
