@@ -51,10 +51,10 @@ from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIE
 # variant's value; `paper` is Algorithm 1 as published (but for when a refit takes effect: --shield-fit), `plus` the
 # combination chosen from the screening in results/README.md, the same on every environment.
 VARIANTS = {
-    "paper": {"substitute_update": "paper", "label_horizon": 1, "distill_ub_weight": "once",
+    "paper": {"substitute_update": "paper", "label_horizon": 1, "distill_ub_weight": "once", "penalty_std_schedule": "constant",
               "epsilon": None, "recovery": "none", "substitute_gae": "continue"},  # epsilon None: Table 1's
     "plus": {"substitute_update": "penalty", "label_horizon": 10, "distill_ub_weight": "multiplicity", "epsilon": 0.6,
-             "recovery": "model", "substitute_gae": "terminal"},
+             "recovery": "model", "substitute_gae": "terminal", "penalty_std_schedule": "linear"},
 }
 SUBSTITUTE_WINDOW = 5  # substitute_failures: failures within this many steps of a substitution
 
@@ -111,9 +111,11 @@ class Args:
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
     failure pi was saved from, as PPO's failures do. Default: the variant's (paper: continue, plus: terminal)"""
     penalty_std_weight: float = 1.0
-    """share of the 'penalty' rows' gradient that reaches the log-std, one parameter for every state (0: they
-    train the mean only). Pushing down a proposal drawn near the mean widens pi everywhere, and a lander that
-    keeps firing never comes to rest (README, Results). Screened on LunarLanderContinuous; plus keeps 1"""
+    """share W of the 'penalty' rows' gradient that reaches the log-std, one parameter for every state (0: they train
+    the mean only): pushing down a proposal drawn near the mean widens pi everywhere (README, Results). plus: 1"""
+    penalty_std_schedule: Annotated[Optional[Literal["constant", "linear"]], DESCRIBED] = None
+    """W over the run: 'constant', or 'linear': W * (1 - (epoch - 1) / epochs), the full push while pi explores
+    out of the early failures, fading as it should come to rest. Default: the variant's (paper: constant, plus: linear)"""
 
     # Policy phase (PPO)
     gamma: float = 0.99
@@ -401,13 +403,18 @@ def end_at_substitutes(rewards, terminated, dones, substituted, penalty):
             np.maximum(dones, substituted))
 
 
-def penalty_rows_log_prob(mean, log_std, actions, penalty_rows, log_std_weight):
-    """log pi(actions) and the entropy of PPO's rows, as gaussian_log_prob and gaussian_entropy; beyond the paper
-    (--penalty-std-weight): on `penalty_rows` (1) the gradient that reaches `log_std` scaled by `log_std_weight`,
-    the values unchanged. The mean's gradient is untouched."""
-    if log_std_weight != 1.0 and penalty_rows is not None:
+def penalty_std_weight_at(args: Args, epoch: int) -> np.float32:
+    """beyond the paper: the share of the 'penalty' rows' gradient that reaches the log-std in `epoch` (1-based)."""
+    fade = 1 - (epoch - 1) / args.epochs if args.penalty_std_schedule == "linear" else 1.0
+    return np.float32(args.penalty_std_weight * fade)
+
+
+def penalty_rows_log_prob(mean, log_std, actions, log_std_weight):
+    """log pi(actions) and the entropy, as gaussian_log_prob and gaussian_entropy; beyond the paper (--penalty-std-weight):
+    the gradient that reaches `log_std` scaled per row by `log_std_weight` (None: 1), the values and the mean's untouched."""
+    if log_std_weight is not None:
         fixed = jax.lax.stop_gradient(log_std)
-        log_std = jnp.where(penalty_rows[..., None] > 0, fixed + log_std_weight * (log_std - fixed), log_std)
+        log_std = fixed + log_std_weight[..., None] * (log_std - fixed)
     return gaussian_log_prob(mean, log_std, actions), gaussian_entropy(log_std)
 
 
@@ -418,7 +425,7 @@ def substitute_batch(batch, mode, proposal_logp=None):
     proposed it) in their place, with advantage PENALTY - V(s), a one-step terminal (Recovery RL); 'both':
     the executed steps, substituted ones on `exec_adv`, with those proposal rows appended (masked elsewhere).
     Advantages are normalised over the rows the loss keeps. Returns the policy phase's batch + `mask`."""
-    sub = batch["substituted"]
+    sub, std_weight = batch["substituted"], batch["std_weight"]
     adv, mask = batch["adv"], (1.0 - sub) if mode == "drop" else jnp.ones_like(sub)
     if mode == "penalty":
         batch = dict(batch, actions=jnp.where(sub[:, None] > 0, batch["proposal"], batch["actions"]),
@@ -431,8 +438,9 @@ def substitute_batch(batch, mode, proposal_logp=None):
         batch, mask = {k: jnp.concatenate([batch[k], proposals[k]]) for k in keys}, jnp.concatenate([mask, sub])
     mean = masked_mean(adv, mask)
     adv = (adv - mean) / (jnp.sqrt(masked_mean((adv - mean) ** 2, mask)) + 1e-8)
-    penalty_rows = jnp.concatenate([0 * sub, sub]) if mode == "both" else sub * (mode == "penalty")  # the proposals
-    return {k: batch[k] for k in keys} | {"adv": adv, "mask": mask, "penalty_rows": penalty_rows}
+    proposal_rows = jnp.concatenate([0 * sub, sub]) if mode == "both" else sub * (mode == "penalty")
+    log_std_weight = 1.0 - proposal_rows * (1.0 - std_weight)  # --penalty-std-weight W on those rows, else 1
+    return {k: batch[k] for k in keys} | {"adv": adv, "mask": mask, "log_std_weight": log_std_weight}
 
 
 def minibatch_scan(state, data, key, epochs, num_minibatches, step):
@@ -527,8 +535,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             a_s, c_s = states
 
             def actor_loss(params):
-                logp, ent = penalty_rows_log_prob(*actor.apply(params, mb["obs"]), mb["actions"], mb.get("penalty_rows"),
-                                                  args.penalty_std_weight)
+                logp, ent = penalty_rows_log_prob(*actor.apply(params, mb["obs"]), mb["actions"], mb.get("log_std_weight"))
                 mask = mb["mask"] if "mask" in mb else jnp.ones_like(logp)
                 return ppo_policy_loss(logp, mb["logp"], mb["adv"], ent, mask, args.clip_coef, args.ent_coef)
 
@@ -762,7 +769,8 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
                  "returns": returns.reshape(N)}
         if args.substitute_update != "paper":
             batch |= {"substituted": flat(substituted.astype(np.float32)), "proposal": flat(cand_buf[:, :, 0]),
-                      "values": flat(eb_values), "exec_adv": flat(exec_adv), "penalty": np.float32(args.penalty)}
+                      "values": flat(eb_values), "exec_adv": flat(exec_adv), "penalty": np.float32(args.penalty),
+                      "std_weight": penalty_std_weight_at(args, epoch)}  # beyond the paper: --penalty-std-schedule
         actor_state, critic_state, key, (pg_loss, v_loss, entropy, approx_kl, clip_frac) = policy_phase(
             actor_state, critic_state, batch, key)
         guard("policy phase (PPO loss or parameters)", (pg_loss, v_loss), (actor_state.params, critic_state.params))

@@ -475,16 +475,12 @@ def check_commands(jobs, root: str) -> None:
             continue
         checked.add(key)
         module = _load_file("_grid_check_" + re.sub(r"\W", "_", job.script), os.path.join(REPO, job.script))
-        err = io.StringIO()
         try:
-            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            with contextlib.redirect_stdout(io.StringIO()):
                 parse(module.Args, os.path.splitext(os.path.basename(job.script))[0], module.validate, argv)
-        except (ArgumentError, SystemExit) as e:  # tyro draws a box on stderr: its title, then the message
-            lines = [line.strip(" |+-\u2502\u256d\u2570\u256e\u256f\u2500") for line in err.getvalue().splitlines()]
-            lines = [line for line in lines if line and not line.startswith("For full helptext")] or ["refused"]
-            why = e if isinstance(e, ArgumentError) else lines[min(1, len(lines) - 1)][:300]
+        except ArgumentError as e:
             shown = shlex.join(["python", job.script, *argv[:-3]])  # without --output-dir and --quiet
-            raise GridError(f"{env_dir(job.env)}/{job.cell}: `{shown}` would be refused: {why}") from None
+            raise GridError(f"{env_dir(job.env)}/{job.cell}: `{shown}` would be refused: {e}") from None
 
 
 def log_invocation(root: str, jobs, argv, script: str = __file__) -> None:

@@ -391,13 +391,32 @@ def evaluate_run(agent: Agent, args) -> None:
         print(f"video: {os.path.join(video_dir, 'evaluate-episode-0.mp4')}")
 
 
+def tyro_message(box: str) -> str:
+    """tyro's refusal, a box drawn on stderr (its title, the message, a rule, 'For full helptext'), as one line:
+    the message's first paragraph."""
+    lines = [line.strip(" |+\u2502\u256d\u2570\u256e\u256f") for line in box.splitlines()][1:]
+    paragraph = []
+    for line in lines:
+        if line and not set(line) <= set("-\u2500"):
+            paragraph.append(line)
+        elif paragraph:  # a blank line or a rule ends it (a plain console draws one under the title too)
+            break
+    return " ".join(paragraph) or "the command line was refused (see --help)"
+
+
 def parse(args_class, script: str, validate, argv=None, flag: str = "--evaluate"):
     """Command line -> (args, env spec, checkpoint or None). With --resume the run's saved
     arguments are used; from the command line only --epochs (to extend the run) and --quiet.
     With --evaluate too, and the evaluation's own flags. Bad input raises ArgumentError."""
-    import tyro
-
-    args = tyro.cli(args_class, args=argv)
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            args = tyro.cli(args_class, args=argv)
+    except SystemExit as e:
+        if not e.code:  # --help
+            raise
+        raise ArgumentError(tyro_message(err.getvalue())) from None
+    sys.stderr.write(err.getvalue())
     checkpoint = None
     if getattr(args, "evaluate", None) is not None:
         defaults = args_class()

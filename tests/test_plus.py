@@ -134,7 +134,8 @@ def _batch(discrete):
     proposal = jnp.array([1, 0, 0, 1]) if discrete else jnp.array([[-1.0], [-2.0], [-3.0], [-4.0]])
     return {"obs": jnp.zeros((4, 2)), "actions": actions, "logp": jnp.array([-0.1, -0.2, -0.3, -0.4]),
             "adv": jnp.array([1.0, -1.0, 3.0, 5.0]), "returns": jnp.zeros(4), "substituted": jnp.array([0.0, 1.0, 0.0, 1.0]),
-            "proposal": proposal, "values": jnp.array([2.0, 4.0, 6.0, 8.0]), "penalty": jnp.float32(-10.0)}
+            "proposal": proposal, "values": jnp.array([2.0, 4.0, 6.0, 8.0]), "penalty": jnp.float32(-10.0),
+            "std_weight": jnp.float32(0.25)}  # continuous: --penalty-std-weight this epoch
 
 
 @pytest.mark.parametrize("module,discrete", [(pd, True), (pc, False)])
@@ -157,9 +158,9 @@ def test_penalty_trains_the_blocked_proposal_with_penalty_minus_value(module, di
     np.testing.assert_allclose(out["logp"], [-0.1, -6.0, -0.3, -8.0])
     raw = np.array([1.0, -10.0 - 4.0, 3.0, -10.0 - 8.0])
     np.testing.assert_allclose(out["adv"], (raw - raw.mean()) / raw.std(), atol=1e-6)
-    if module is pc:  # the rows --penalty-std-weight scales: the proposals only
-        np.testing.assert_array_equal(out["penalty_rows"], [0, 1, 0, 1])
-        np.testing.assert_array_equal(module.substitute_batch(b, "drop")["penalty_rows"], [0, 0, 0, 0])
+    if module is pc:  # --penalty-std-weight scales the log-std gradient of the proposal rows only
+        np.testing.assert_array_equal(out["log_std_weight"], [1, 0.25, 1, 0.25])
+        np.testing.assert_array_equal(module.substitute_batch(b, "drop")["log_std_weight"], [1, 1, 1, 1])
 
 
 @pytest.mark.parametrize("module,discrete", [(pd, True), (pc, False)])
@@ -176,7 +177,7 @@ def test_both_trains_the_executed_substitute_and_appends_its_blocked_proposal(mo
     adv = np.asarray(out["adv"])[[0, 1, 2, 3, 5, 7]]
     np.testing.assert_allclose(adv, (kept - kept.mean()) / kept.std(), atol=1e-6)
     if module is pc:  # --penalty-std-weight scales the proposal rows
-        np.testing.assert_array_equal(out["penalty_rows"], [0, 0, 0, 0, 0, 1, 0, 1])
+        np.testing.assert_array_equal(out["log_std_weight"], [1, 1, 1, 1, 1, 0.25, 1, 0.25])
 
 
 # -- the fallback and the diagnostics ----------------------------------------------------------------
@@ -216,7 +217,7 @@ def test_variant_sets_its_options_and_explicit_flags_override(module, script, en
     assert paper.epsilon == (0.85 if env == "LunarLander-v2" else 1.0)  # Table 1
     assert paper.ent_coef == (0.01 if env == "LunarLander-v2" else 0.0)  # the PPO baselines' bonus, unchanged
     if module is pc:  # every penalty row's gradient reaches the log-std unless asked otherwise
-        assert paper.penalty_std_weight == 1.0
+        assert (paper.penalty_std_weight, paper.penalty_std_schedule) == (1.0, "constant")
     plus = parse(module.Args, script, module.validate, ["--env-id", env, "--variant", "plus", "--output-dir", str(tmp_path)])[0]
     for name, value in module.VARIANTS["plus"].items():
         assert getattr(plus, name) == value

@@ -79,9 +79,10 @@ def test_actor_log_std_is_state_independent_and_initialised():
 
 def test_penalty_std_weight_scales_only_the_penalty_rows_log_std_gradient():
     mean, log_std = jnp.array([[0.2, -0.1]] * 3), jnp.array([[-0.5, 0.3]] * 3)
-    actions, rows, w = jnp.array([[1.0, 0.5], [-0.7, 0.4], [0.3, -2.0]]), jnp.array([0.0, 1.0, 0.0]), 0.25
-    f = lambda m, ls: pc.penalty_rows_log_prob(m, ls, actions, rows, w)[0].sum()
-    logp, ent = pc.penalty_rows_log_prob(mean, log_std, actions, rows, w)
+    actions, w = jnp.array([[1.0, 0.5], [-0.7, 0.4], [0.3, -2.0]]), 0.25
+    rows = jnp.array([1.0, w, 1.0])  # as substitute_batch gives them: W on the penalty row, 1 elsewhere
+    f = lambda m, ls: pc.penalty_rows_log_prob(m, ls, actions, rows)[0].sum()
+    logp, ent = pc.penalty_rows_log_prob(mean, log_std, actions, rows)
     sigma = np.exp(np.asarray(log_std))
     z = (np.asarray(actions) - np.asarray(mean)) / sigma
     np.testing.assert_allclose(logp, stats.norm.logpdf(np.asarray(actions), np.asarray(mean), sigma).sum(-1), rtol=1e-5)
@@ -90,8 +91,18 @@ def test_penalty_std_weight_scales_only_the_penalty_rows_log_std_gradient():
     # d log N / d log_std = z^2 - 1 per dimension, scaled by w on the penalty row only; d / d mean = z / sigma
     np.testing.assert_allclose(g_log_std, (z ** 2 - 1) * np.array([[1.0], [w], [1.0]]), rtol=1e-5)
     np.testing.assert_allclose(g_mean, z / sigma, rtol=1e-5)
-    g_one = jax.grad(lambda ls: pc.penalty_rows_log_prob(mean, ls, actions, rows, 1.0)[0].sum())(log_std)
-    np.testing.assert_allclose(g_one, z ** 2 - 1, rtol=1e-5)  # weight 1: the paper's gradient
+    for ones in (None, jnp.ones(3)):  # weight 1: the paper's gradient, exactly
+        g_one = jax.grad(lambda ls: pc.penalty_rows_log_prob(mean, ls, actions, ones)[0].sum())(log_std)
+        np.testing.assert_array_equal(g_one, jax.grad(lambda ls: pc.gaussian_log_prob(mean, ls, actions).sum())(log_std))
+    np.testing.assert_allclose(g_one, z ** 2 - 1, rtol=1e-5)
+
+
+def test_penalty_std_schedule_gives_w_each_epoch_or_fades_it_linearly():
+    args = pc.Args(epochs=4, penalty_std_weight=0.8, penalty_std_schedule="linear")
+    # by hand: 0.8 * (1 - (epoch - 1) / 4) for epochs 1..4
+    np.testing.assert_allclose([pc.penalty_std_weight_at(args, e) for e in (1, 2, 3, 4)], [0.8, 0.6, 0.4, 0.2], rtol=1e-6)
+    args.penalty_std_schedule = "constant"
+    assert [pc.penalty_std_weight_at(args, e) for e in (1, 4)] == [np.float32(0.8)] * 2
 
 
 # -- candidate selection ---------------------------------------------------------------------------
@@ -327,6 +338,8 @@ def test_background_fits_take_effect_later_than_the_papers(runs):
 @pytest.mark.parametrize("extra,needle", [
     (["--epsilon", "1.5"], "--epsilon"),
     (["--variant", "plus", "--penalty-std-weight", "-0.1"], "--penalty-std-weight"),
+    (["--penalty-std-schedule", "cosine"], "invalid choice 'cosine' for argument '--penalty-std-schedule'"),
+    (["--epochs", "ten"], "Error parsing --epochs"),  # tyro's box, as one line
     (["--num-envs", "0"], "--num-envs"),
     (["--env-id", "CartPole-v1"], "has discrete actions: use pspo_discrete.py"),
     (["--env-id", "Foo-v0"], "Foo-v0"),

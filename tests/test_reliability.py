@@ -246,16 +246,16 @@ def test_bad_input_table(tmp_path, script):
 
 @pytest.mark.parametrize("script", sorted(SCRIPTS))
 def test_bad_input_from_the_shell_is_one_line(tmp_path, script):
-    """The same refusal from the command line: one "error:" line, a non-zero exit, no traceback;
-    tyro's own parse errors (a word for a number) exit non-zero without a traceback too."""
+    """The same refusal from the command line: one "error:" line, a non-zero exit, no traceback; tyro's own
+    refusals (a word for a number, a value not among the choices, an unknown flag) too, not its box."""
     out = tmp_path / "out"
-    for flags, one_line in ((["--env-id", SCRIPTS[script][1]], True), (["--seed", "x"], False)):
+    for flags, needle in ((["--env-id", SCRIPTS[script][1]], ""), (["--seed", "x"], "Error parsing --seed"),
+                          (["--bogus"], "Unrecognized options: --bogus")):
         proc = subprocess.run(cmd(script, *flags, "--output-dir", str(out)), capture_output=True, text=True,
                               cwd=ROOT, env=ENV, timeout=120)
         assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
-        if one_line:
-            lines = [l for l in proc.stderr.splitlines() if l.strip()]
-            assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
+        lines = [l for l in proc.stderr.splitlines() if l.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], proc.stderr
         assert not out.exists()
 
 
