@@ -411,7 +411,7 @@ def penalty_std_weight_at(args: Args, epoch: int) -> np.float32:
 
 def penalty_rows_log_prob(mean, log_std, actions, log_std_weight):
     """log pi(actions) and the entropy, as gaussian_log_prob and gaussian_entropy; beyond the paper (--penalty-std-weight):
-    the gradient that reaches `log_std` scaled per row by `log_std_weight` (None: 1), the values and the mean's untouched."""
+    the gradient that reaches `log_std` scaled per row by `log_std_weight` (None: 1); values, mean's gradient as before."""
     if log_std_weight is not None:
         fixed = jax.lax.stop_gradient(log_std)
         log_std = fixed + log_std_weight[..., None] * (log_std - fixed)
