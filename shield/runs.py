@@ -444,7 +444,14 @@ def parse(args_class, script: str, validate, argv=None, flag: str = "--evaluate"
             raise ArgumentError(f"--resume continues a run with its saved arguments: only --epochs and --quiet may "
                                 f"come with it (got {', '.join(given)})")
         checkpoint = load_checkpoint(args.resume, script)
-        saved = args_class(**checkpoint["args"])
+        fields = {f.name for f in dataclasses.fields(args_class)}
+        gone = sorted(set(checkpoint["args"]) - fields)
+        require(not gone, f"--resume {args.resume!r} ran with options this code no longer has ({', '.join(gone)}): "
+                          "resume it with the code that started it")
+        # An option newer than the checkpoint takes its paper variant's value: each departure came in as a named
+        # option whose paper value is the code as it was, so the run goes on as it began.
+        paper = getattr(sys.modules.get(args_class.__module__), "VARIANTS", {}).get("paper", {})
+        saved = args_class(**{**{k: v for k, v in paper.items() if k not in checkpoint["args"]}, **checkpoint["args"]})
         args = dataclasses.replace(saved, resume=args.resume, quiet=args.quiet,
                                    epochs=saved.epochs if args.epochs is None else args.epochs)
     # numpy, sklearn and gymnasium all take seeds in [0, 2**32): refuse others before anything is written.

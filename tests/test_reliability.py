@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from shield.runs import TIMING_COLUMNS, ArgumentError, NonFiniteError, parse
+from shield.runs import CHECKPOINT_VERSION, TIMING_COLUMNS, ArgumentError, NonFiniteError, parse
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "WANDB_MODE": "offline"}
@@ -279,3 +279,32 @@ def test_write_probe_tries_for_real_and_leaves_nothing(tmp_path):
         assert not _creatable_dir("/proc/pspo_no_such_dir")
         with pytest.raises(ArgumentError, match="cannot be written"):
             check_output_file("/proc/pspo_no_such_file.md")
+
+
+def test_resume_of_a_checkpoint_older_than_an_option_keeps_the_run_as_it_began(tmp_path):
+    """A variant option added after a checkpoint was written takes its paper value there (the code as it was),
+    not the variant's new one; an option the code no longer has is refused in one line."""
+    import dataclasses
+
+    module = load_script("pspo_continuous.py")
+    fresh, _, _ = parse(module.Args, "pspo_continuous", module.validate,
+                        ["--env-id", "LunarLanderContinuous-v2", "--variant", "plus", "--output-dir", str(tmp_path / "out")])
+    assert fresh.penalty_std_schedule == "linear"
+    old_args = dataclasses.asdict(fresh)
+    del old_args["penalty_std_schedule"]  # as a checkpoint written before the option existed
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    (run / "metrics.csv").write_text("")
+
+    def write(args):
+        with open(run / "checkpoint.pkl", "wb") as f:
+            pickle.dump({"version": CHECKPOINT_VERSION, "script": "pspo_continuous", "args": args, "epoch": 1}, f)
+
+    write(old_args)
+    resumed, _, _ = parse(module.Args, "pspo_continuous", module.validate, ["--resume", str(run)])
+    assert resumed.penalty_std_schedule == "constant" and resumed.substitute_update == "penalty"  # still plus
+    write({**old_args, "fallback": "lowest"})  # an option since removed
+    with pytest.raises(ArgumentError) as err:
+        parse(module.Args, "pspo_continuous", module.validate, ["--resume", str(run)])
+    assert "no longer has (fallback)" in str(err.value) and "\n" not in str(err.value)
