@@ -40,7 +40,7 @@ from flax import serialization
 from flax.training.train_state import TrainState
 
 from shield import (AdaptiveShield, EnvSpecError, evaluate_episodes, failures_after, forest_predict,
-                    load_initial_shield, make_vector_env, resolve_env, step_outcome)
+                    load_initial_shield, make_vector_env, on_rows, resolve_env, step_outcome)
 from shield.recovery import DynamicsModel, recover, recovery_refusal
 from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
@@ -320,9 +320,9 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
                     greedy_first=False, recovery=None):
     """Algo 1 L6-15 for E envs at once: draw K = `num_candidates` actions per env from pi, query the
     compiled shield on the rows [obs, clipped candidate], take the first allowed candidate
-    (fallback: the first). The first candidate of every env is queried first; the other E * (K - 1)
-    rows only when one of them is blocked (the answer is the same, and the query is ~K times
-    cheaper on the steps where nothing is blocked, which are most of them). `greedy_first`
+    (fallback: the first). The first candidate of every env is queried first; the other K - 1 only of
+    the envs whose first is blocked (the answer is the same, and the query costs ~K times less on the
+    steps where nothing is blocked, which are most of them). `greedy_first`
     (--evaluate --eval-shield): the first candidate is the mean action. beyond the paper (--recovery model):
     `recovery` = (dynamics model arrays, EnvSpec, pi's greedy action of an observation): where the model
     predicts the executed action's path breaks the constraint, the recovery planner's action may run.
@@ -345,11 +345,10 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
         features = jnp.concatenate([jnp.broadcast_to(obs[:, None, :], (E, K, obs.shape[-1])), clipped], axis=-1)
         # The binary shield has one output column: P(label 1 = unsafe) of each row.
         p_first = forest_predict(forest, features[:, 0], n_trees)[:, 0]
-        p_rest = jnp.zeros((E, 0)) if K == 1 else jax.lax.cond(
-            jnp.any(p_first > epsilon),
-            lambda: forest_predict(forest, features[:, 1:].reshape(E * (K - 1), -1), n_trees)[:, 0].reshape(E, K - 1),
-            lambda: jnp.zeros((E, K - 1)),  # never looked at: every env executes its first candidate
-        )
+        # The other candidates only of the envs whose first is blocked (the rest are never looked at).
+        rest = lambda rows: forest_predict(forest, features[rows, 1:].reshape(-1, features.shape[-1]), n_trees)[
+            :, 0].reshape(rows.shape[0], K - 1)
+        p_rest = jnp.zeros((E, 0)) if K == 1 else on_rows(p_first > epsilon, rest, jnp.zeros((E, K - 1)))
         idx, blocked, fallback = first_allowed(jnp.concatenate([p_first[:, None], p_rest], axis=1), epsilon)
     else:
         idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)

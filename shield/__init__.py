@@ -6,9 +6,9 @@ from shield.adaptive import (AdaptiveShield, all_action_rows, failures_after, lo
                              one_hot_features)
 from shield.envs import (ENV_SPECS, EnvSpec, EnvSpecError, SafetyWrapper, UnknownEnvError, check_env, evaluate_episodes,
                          make_env, make_vector_env, register_env, resolve_env, step_outcome, supported_ids)
-from shield.forest import ForestArrays, export_forest, forest_predict
+from shield.forest import ForestArrays, export_forest, forest_predict, on_rows
 
 __all__ = ["AdaptiveShield", "ENV_SPECS", "EnvSpec", "EnvSpecError", "ForestArrays", "SafetyWrapper", "UnknownEnvError",
            "all_action_rows", "check_env", "evaluate_episodes", "export_forest", "failures_after", "forest_predict",
-           "load_initial_shield", "make_env", "make_vector_env", "multi_step_labels", "one_hot_features", "register_env",
-           "resolve_env", "step_outcome", "supported_ids"]
+           "load_initial_shield", "make_env", "make_vector_env", "multi_step_labels", "on_rows", "one_hot_features",
+           "register_env", "resolve_env", "step_outcome", "supported_ids"]

@@ -147,3 +147,32 @@ def forest_predict(arrays: ForestArrays, x: jax.Array, n_trees: int, compact: bo
 
     node = staged(node, row_start, 0, _FIRST_STAGE).reshape(rows, n_trees)
     return arrays.value[node].mean(axis=1)
+
+
+def slot_sizes(n_rows: int) -> tuple[int, ...]:
+    """The batch sizes `on_rows` compiles for `n_rows` rows: 2, 4, 8, ... below n_rows, then all of them."""
+    sizes = [2]
+    while sizes[-1] < n_rows:
+        sizes.append(2 * sizes[-1])
+    return tuple(sizes[:-1]) + (n_rows,)
+
+
+def on_rows(mask: jax.Array, fn, default):
+    """`fn` on just the rows where `mask` (E,) holds, its answers scattered into `default`, a pytree of
+    (E, ...) arrays that the other rows keep. The rows are gathered into the smallest of `slot_sizes(E)`
+    that holds them, so the work grows with the rows that need it; `fn(rows)` gets their indices (R,),
+    padded with E (out of range: a gather there reads row E - 1, a scatter drops it), and returns (R, ...)
+    arrays. Exact as long as `fn` treats each row on its own. No row: `default` itself, at no cost
+    (lax.switch with the no-op branch first, which XLA's CPU backend runs without copying operands)."""
+    E = mask.shape[0]
+    sizes = slot_sizes(E)
+
+    def gathered(size):
+        def branch():
+            rows = jnp.nonzero(mask, size=size, fill_value=E)[0]
+            return jax.tree.map(lambda d, x: d.at[rows].set(x, mode="drop"), default, fn(rows))
+        return branch
+
+    n = mask.sum()
+    which = jnp.where(n == 0, 0, 1 + jnp.searchsorted(jnp.asarray(sizes), n))
+    return jax.lax.switch(which, [lambda: default] + [gathered(size) for size in sizes])

@@ -24,6 +24,7 @@ import numpy as np
 import optax
 
 from shield.envs import EnvSpecError
+from shield.forest import on_rows
 
 HORIZON, BLOCK, SEQUENCES = 50, 5, 32  # 32 sampled sequences of 10 held blocks of 5 steps per state
 LAYERS, HIDDEN = 1, 128  # the model: one hidden layer, ~7x fewer multiply-adds a planning step than two
@@ -75,24 +76,26 @@ def predict_next(arrays, obs, actions, n_actions=None):
     return obs + _Net(obs.shape[-1]).apply(arrays["params"], x) * arrays["d_std"] + arrays["d_mean"]
 
 
-def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, high=None):
+def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, high=None, rows=None):
     """For E states (E, D) and pi's candidates (E, K[, A]): the first action of the sequence with the most
     predicted safe steps (E[, A]), and that count (E,). Sequence k < K is candidate k, then `policy`
     (pi's greedy action) in every predicted state; then K sequences that hold candidate k for a block,
     then random blocks; then constant sequences (discrete: one per action; continuous: `held_actions`);
-    the rest random blocks."""
+    the rest random blocks. `rows` (R,): plan for those of the E states only, (R[, A]) and (R,); their random
+    blocks are drawn for all E, so a state's plan is the same whichever others are planned with it."""
     safe, E, K, B = traced_constraint(spec), obs.shape[0], candidates.shape[1], HORIZON // BLOCK
     L = min(K, SEQUENCES)  # candidates that lead a held-block sequence
     if n_actions:
         blocks = jax.random.randint(key, (E, SEQUENCES, B), 0, n_actions)
-        constant = jnp.broadcast_to(jnp.arange(n_actions)[None, :, None], (E, n_actions, B))
-        blocks = jnp.concatenate([blocks[:, :L].at[:, :, 0].set(candidates[:, :L]), constant, blocks[:, L:]], axis=1)
+        held = jnp.arange(n_actions)
     else:
-        candidates = jnp.clip(candidates, low, high)
         blocks = jax.random.uniform(key, (E, SEQUENCES, B, low.shape[0]), minval=low, maxval=high)
-        held = held_actions(low, high)
-        constant = jnp.broadcast_to(held[None, :, None], (E, held.shape[0], B, low.shape[0]))
-        blocks = jnp.concatenate([blocks[:, :L].at[:, :, 0].set(candidates[:, :L]), constant, blocks[:, L:]], axis=1)
+        candidates, held = jnp.clip(candidates, low, high), held_actions(low, high)
+    if rows is not None:
+        obs, candidates, blocks = obs[rows], candidates[rows], blocks[rows]
+    E = obs.shape[0]
+    constant = jnp.broadcast_to(held[None, :, None], (E, held.shape[0], B) + held.shape[1:])
+    blocks = jnp.concatenate([blocks[:, :L].at[:, :, 0].set(candidates[:, :L]), constant, blocks[:, L:]], axis=1)
     led = jnp.broadcast_to(candidates[:, :, None], (E, K, HORIZON) + candidates.shape[2:])  # pi takes over below
     actions = jnp.concatenate([led, jnp.repeat(blocks, BLOCK, axis=2)], axis=1)  # (E, S, H[, A])
 
@@ -142,19 +145,19 @@ def recover(arrays, obs, candidates, executed, key, spec, policy, n_actions=None
     """`executed` (E[, A]) with the planner's action in the rows it improves, and the mask of those rows.
     The model checks every env's path (`executed`, then `policy`); every env whose path breaks the
     constraint within HORIZON steps is planned for, and a plan replaces `executed` only where it is
-    predicted safe for longer. The planner runs only on the steps where some env's path breaks, and
-    not before the model's first fit."""
+    predicted safe for longer. The planner runs only for the envs whose path breaks (`on_rows`), and not
+    before the model's first fit."""
     n_path = path_safe_steps(arrays, obs, executed, policy, spec, n_actions)
     breaks = (n_path < HORIZON) & arrays["ready"]
     # the executed action leads the candidates, so its own path is sequence 0 and wins every tie
     led = candidates.at[:, 0].set(executed)
 
-    def planned():
-        action, n_safe = plan(arrays, obs, led, key, spec, policy, n_actions, low, high)
-        changed = action != executed if n_actions else (action != executed).any(-1)
-        return action, (n_safe > n_path) & breaks & changed  # a plan that keeps the action is none
+    def planned(rows):
+        action, n_safe = plan(arrays, obs, led, key, spec, policy, n_actions, low, high, rows=rows)
+        changed = action != executed[rows] if n_actions else (action != executed[rows]).any(-1)
+        return action, (n_safe > n_path[rows]) & breaks[rows] & changed  # a plan that keeps the action is none
 
-    action, better = jax.lax.cond(breaks.any(), planned, lambda: (executed, jnp.zeros(breaks.shape, bool)))
+    action, better = on_rows(breaks, planned, (executed, jnp.zeros(breaks.shape, bool)))
     return jnp.where(better if n_actions else better[:, None], action, executed), better
 
 

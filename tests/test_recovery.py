@@ -1,6 +1,7 @@
 """--recovery model (shield/recovery.py) on hand-made cases: the traced constraint against the
 per-observation one, the planner against a hand-built model whose best action is known, the
-model's check of pi's path and the rows it may replace, and the dynamics model's memory and fit."""
+model's check of pi's path and the rows it may replace, the planner on some rows only (on_rows)
+against the planner on all, and the dynamics model's memory and fit."""
 
 import numpy as np
 import jax
@@ -11,6 +12,7 @@ import pspo_continuous as pc
 import pspo_discrete as pd
 import shield.recovery as recovery
 from shield import ENV_SPECS, EnvSpec, EnvSpecError
+from shield.forest import on_rows, slot_sizes
 from shield.recovery import DynamicsModel, traced_constraint
 
 # Jitted as the scripts call them (one compile per spec, not one eager pass per call).
@@ -122,6 +124,54 @@ def test_recover_plans_for_every_env_whose_path_breaks_and_only_with_a_fitted_mo
         same, none = recover(arrays, x, candidates, executed, key, spec=LINE, policy=policy, n_actions=3)
         np.testing.assert_array_equal(same, executed)
         assert not np.asarray(none).any()
+
+
+def test_on_rows_runs_only_the_flagged_rows_in_the_smallest_slot_that_holds_them():
+    assert slot_sizes(16) == (2, 4, 8, 16) and slot_sizes(5) == (2, 4, 5) and slot_sizes(2) == (2,) and slot_sizes(1) == (1,)
+    E = 16
+    x = jnp.arange(E, dtype=jnp.float32)
+    # fn answers each row with its own value and the number of rows it was given
+    fn = lambda rows: (x[rows] * 10.0, jnp.full(rows.shape, rows.shape[0]))
+    run = jax.jit(lambda mask: on_rows(mask, fn, (-x, jnp.zeros(E, jnp.int32))))
+    for flagged, slot in (([], 0), ([5], 2), ([0, 15], 2), ([1, 2, 3], 4), ([0, 3, 6, 9, 12], 8), (range(9), 16),
+                          (range(16), 16)):
+        mask = np.zeros(E, bool)
+        mask[list(flagged)] = True
+        values, given = run(jnp.asarray(mask))
+        np.testing.assert_array_equal(values, np.where(mask, 10.0 * np.arange(E), -np.arange(E)))
+        np.testing.assert_array_equal(given, np.where(mask, slot, 0))
+
+
+@pytest.mark.parametrize("n_actions", [3, None], ids=["discrete", "continuous"])
+def test_a_state_planned_with_others_or_alone_gets_the_same_plan(n_actions):
+    # The recovery plans only the breaking rows: each row's plan must not depend on which others are planned.
+    # A model fitted to a ~0.05-a-step push of (a, b) by the action, |a|, |b| < 0.3, pi pushing one way.
+    E, D, K, T = 16, 4, 10, 60
+    rng = np.random.default_rng(1)
+    model = DynamicsModel(D, 2, n_actions, seed=3)
+    actions = rng.integers(0, 3, (T, E)) if n_actions else rng.uniform(-1, 1, (T, E, 2)).astype(np.float32)
+    push = (np.eye(3)[actions][..., :2] - np.eye(3)[actions][..., 1:]) if n_actions else actions
+    obs = np.zeros((T, E, D), np.float32)
+    obs[0] = rng.normal(0.0, 0.2, (E, D))
+    for t in range(T - 1):
+        obs[t + 1] = obs[t] + 0.05 * np.concatenate([push[t], np.zeros((E, 2))], -1)
+    model.update(obs, actions, np.zeros((T, E)))
+    spec = EnvSpec("Box-v0", ("a", "b", "c", "d"), lambda o: (abs(o["a"]) < 0.3) & (abs(o["b"]) < 0.3), epsilon=0.5,
+                   n_ss_update=5, penalty=-1.0, epochs=1, discrete=bool(n_actions))
+    if n_actions:
+        policy, bounds = (lambda s: jnp.zeros(s.shape[:-1], jnp.int32)), {}
+        candidates = jnp.asarray(rng.integers(0, 3, (E, K)))
+    else:
+        policy, bounds = (lambda s: jnp.ones(s.shape[:-1] + (2,))), {"low": -jnp.ones(2), "high": jnp.ones(2)}
+        candidates = jnp.asarray(rng.normal(0.0, 1.0, (E, K, 2)).astype(np.float32))
+    args = (model.arrays, jnp.asarray(obs[0]), candidates, jax.random.PRNGKey(4))
+    kwargs = dict(spec=spec, policy=policy, n_actions=n_actions, **bounds)
+    action, n_safe = plan(*args, **kwargs)
+    assert 0 < (np.asarray(n_safe) < recovery.HORIZON).sum() < E  # some states break, some do not
+    for rows in ([3, 11], [0, 5, 9, 15], [7], [12, 4, 4, 15]):
+        some, n_some = plan(*args, rows=jnp.asarray(rows), **kwargs)
+        np.testing.assert_array_equal(some, action[np.asarray(rows)])
+        np.testing.assert_array_equal(n_some, n_safe[np.asarray(rows)])
 
 
 def test_held_actions_are_the_action_boxs_grid_or_its_axis_ends():
