@@ -1,4 +1,4 @@
-"""Speed of PSPO against its PPO ablation and its targets (issues 17 and 23), on the four paper environments.
+"""Speed of PSPO+ against PPO and its targets (issues 17 and 41), on the four paper environments.
 
 Run by hand, never part of the tests:
 
@@ -7,8 +7,8 @@ Run by hand, never part of the tests:
     .venv/bin/python benchmarks/speed.py --whole-runs 0         # the start-up timing only
 
 It prints the markdown report, written to --out as well (default benchmarks/SPEED.md): 1. whole runs side by
-side (the user's LunarLanderContinuous command against its PPO ablation, PSPO+ against PPO on each env),
-2. start-up, and the issues' targets: met or missed, and for a missed one where the measured time went.
+side (PSPO+ against PPO on each env, and at the README's LunarLanderContinuous --epsilon 0.85) and where each
+run's seconds went, phase by phase, 2. start-up, and the issues' targets: met or missed.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import csv
 import datetime
 import glob
 import importlib
+import json
 import os
 import platform
 import shlex
@@ -39,16 +40,12 @@ from shield.runs import ArgumentError, check_output_dir, check_output_file, pack
 PAPER_ENVS = ("CartPole-v1", "LunarLander-v2", "InvertedPendulum-v2", "LunarLanderContinuous-v2")
 SCRIPT = {True: "pspo_discrete.py", False: "pspo_continuous.py"}  # by EnvSpec.discrete
 PPO_FLAGS = ("--no-shield", "--no-aux")  # the PPO ablation, the paper's BASE1
-USER_FLAGS = ("--epsilon", "0.85")  # the README's user command on LunarLanderContinuous (Table 1's epsilon 1 never blocks)
+USER_FLAGS = ("--epsilon", "0.85")  # the README's LunarLanderContinuous command (Table 1's epsilon 1 never blocks)
 QUICK_BUDGET = {"epochs": 1, "steps_per_epoch": 256}  # --quick's whole runs, where --epochs / --steps-per-epoch are unset
-# Where a whole run's seconds go: these metrics.csv columns (written every epoch), summed over its epochs.
-SPLIT = {"collect_s": "collect_seconds", "update_s": "update_seconds", "fit_s": "shield_fit_seconds",
-         "compile_s": "compile_seconds"}
 
-# Targets of issues 17 and 23: whole runs side by side (23), the fit share of a PSPO run and process start to
+# Targets of issues 17 and 41: whole runs side by side (41), the fit share of a PSPO run and process start to
 # the first env step (17).
-TARGET_USER_OVER_PPO = 1.2
-TARGET_PLUS_OVER_PPO = 1.3
+TARGET_PLUS_OVER_PPO = 1.5
 TARGET_FIT_SHARE = 0.10
 TARGET_FIRST_STEP_S = 2.0
 FIRST_STEP_RUNS = (("pspo_discrete.py", "--epsilon", "0.6"),
@@ -57,6 +54,26 @@ FIRST_STEP_RUNS = (("pspo_discrete.py", "--epsilon", "0.6"),
 FIRST_STEP_PROBE = ("import os, sys; sys.argv = sys.argv[1:]; sys.path.insert(0, os.getcwd()); import shield.envs as E; "
                     "E.SafeVectorEnv.step = lambda self, a: (print('FIRST STEP', flush=True), os._exit(0)); "
                     "import runpy; runpy.run_path(sys.argv[0], run_name='__main__')")
+# Where a whole run's seconds go: the script runs with its jitted calls (less their compiles), env steps and the
+# shield's and dynamics model's host work timed, and writes the totals to $PSPO_PHASES as JSON when it exits.
+PHASES_PROBE = ("import atexit, json, os, sys, time; sys.argv = sys.argv[1:]; sys.path.insert(0, os.getcwd()); "
+                "import shield.runs as R, shield.envs as E, shield.adaptive as A; s = {}\n"
+                "def timed(label, f):\n def g(*a, **k):\n  t = time.perf_counter(); out = f(*a, **k)\n"
+                "  s[label] = s.get(label, 0.0) + time.perf_counter() - t; return out\n return g\n"
+                "call = R.TimedJit.__call__\n"
+                "def jit_call(self, *a):\n c = self.compile_seconds; out = timed(self._jitted.__name__, call)(self, *a)\n"
+                " s[self._jitted.__name__] -= self.compile_seconds - c\n"
+                " s['compiles'] = s.get('compiles', 0.0) + self.compile_seconds - c; return out\n"
+                "R.TimedJit.__call__ = jit_call; E.SafeVectorEnv.step = timed('env', E.SafeVectorEnv.step)\n"
+                "for m in ('fit', 'finish_fit', 'record_steps', 'update_dynamics'): "
+                "setattr(A.AdaptiveShield, m, timed(m, getattr(A.AdaptiveShield, m)))\n"
+                "atexit.register(lambda: json.dump(s, open(os.environ['PSPO_PHASES'], 'w')))\n"
+                "import runpy; runpy.run_path(sys.argv[0], run_name='__main__')")
+# The report's phases, each the sum of the probe's labels ('<lambda>': the critic's values at time limits).
+PHASES = {"action selection (pi, shield, recovery)": ("select_action",), "env steps": ("env",),
+          "PPO update, GAE, values": ("policy_phase", "gae", "<lambda>"), "aux phase and AuxUpdate": ("aux_phase", "aux_update"),
+          "shield fits and memory": ("fit", "finish_fit", "record_steps"), "dynamics model fits": ("update_dynamics",),
+          "evaluation (greedy actions)": ("greedy_action",), "compiles": ("compiles",)}
 
 
 def log(msg: str) -> None:
@@ -81,11 +98,13 @@ def at_most(value, target):
     return None if value is None else value <= target
 
 
-def run(cmd: list[str], timeout: float) -> tuple[object, str, str, float]:
-    """Run `cmd` from the repository root: (exit code, or why it timed out; stdout; stderr; wall seconds)."""
+def run(cmd: list[str], timeout: float, env: dict | None = None) -> tuple[object, str, str, float]:
+    """Run `cmd` from the repository root (`env`: more environment variables): (exit code, or why it timed out;
+    stdout; stderr; wall seconds)."""
     start = time.perf_counter()
     try:
-        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout,
+                              env={**os.environ, **(env or {})})
         rc, out, err = proc.returncode, proc.stdout, proc.stderr
     except subprocess.TimeoutExpired as e:  # its stderr can come back as bytes despite text=True
         err = e.stderr.decode(errors="replace") if isinstance(e.stderr, bytes) else (e.stderr or "")
@@ -94,19 +113,25 @@ def run(cmd: list[str], timeout: float) -> tuple[object, str, str, float]:
 
 
 def train(args: list[str], timeout: float, keep_dir: str | None) -> tuple:
-    """Run `python ARGS --output-dir DIR`, DIR fresh under keep_dir (or temporary): (rc, stderr, seconds, the
-    rows of the metrics.csv the script wrote there)."""
+    """Run `python ARGS --output-dir DIR` under PHASES_PROBE, DIR fresh under keep_dir (or temporary): (rc, stderr,
+    seconds, the rows of the metrics.csv the script wrote there, the seconds of each phase, PHASES' keys)."""
     if keep_dir is None:
         with tempfile.TemporaryDirectory(prefix="pspo_whole_") as tmp:
             return train(args, timeout, tmp)
     os.makedirs(keep_dir, exist_ok=True)
     out_dir = tempfile.mkdtemp(prefix="whole_", dir=keep_dir)
-    rc, _, err, seconds = run([sys.executable, *args, "--output-dir", out_dir], timeout)
+    phases_file = os.path.join(out_dir, "phases.json")
+    rc, _, err, seconds = run([sys.executable, "-c", PHASES_PROBE, *args, "--output-dir", out_dir], timeout,
+                              {"PSPO_PHASES": phases_file})
+    phases = {}
+    with contextlib.suppress(OSError, ValueError), open(phases_file) as f:
+        probed = json.load(f)
+        phases = {name: sum(probed.get(label, 0.0) for label in labels) for name, labels in PHASES.items()}
     paths = sorted(glob.glob(os.path.join(glob.escape(out_dir), "*", "metrics.csv")))
     if not paths:
-        return rc, err, seconds, []
+        return rc, err, seconds, [], phases
     with open(paths[0], newline="") as f:
-        return rc, err, seconds, list(csv.DictReader(f))
+        return rc, err, seconds, list(csv.DictReader(f)), phases
 
 
 def last_line(text: str | None) -> str:
@@ -120,15 +145,15 @@ def column_sum(rows, key) -> float:
 
 # -- 1. whole runs side by side --------------------------------------------------------------------
 def comparisons(env_specs) -> list[tuple[str, list[str], list[str], float]]:
-    """(name, PSPO command, PPO command, target ratio) of section 1 on the envs asked for: on
-    LunarLanderContinuous the user's command (<= 1.2x its PPO ablation), on each env PSPO+ (<= 1.3x PPO)."""
+    """(name, PSPO command, PPO command, target ratio) of section 1 on the envs asked for: on each env PSPO+,
+    and on LunarLanderContinuous PSPO+ at the README's --epsilon 0.85 too, each <= 1.5x PPO at the same flags."""
     out = []
     for env, spec in env_specs:
         cmd = [SCRIPT[spec.discrete], "--env-id", env]
-        if spec.gym_id == "LunarLanderContinuous-v3":
-            out.append((f"{env}: the user's command", cmd + [*USER_FLAGS], cmd + [*USER_FLAGS, *PPO_FLAGS],
-                        TARGET_USER_OVER_PPO))
         out.append((f"{env}: PSPO+", cmd + ["--variant", "plus"], cmd + [*PPO_FLAGS], TARGET_PLUS_OVER_PPO))
+        if spec.gym_id == "LunarLanderContinuous-v3":
+            out.append((f"{env}: PSPO+ {' '.join(USER_FLAGS)}", cmd + ["--variant", "plus", *USER_FLAGS],
+                        cmd + [*USER_FLAGS, *PPO_FLAGS], TARGET_PLUS_OVER_PPO))
     return out
 
 
@@ -142,14 +167,16 @@ def whole_run(cmd: list[str], opts) -> dict:
     """`python CMD` to its end as a user runs it (Table 2 epochs, evaluation, checkpoints, unless --epochs and
     --steps-per-epoch override the budget): process seconds and the totals of its metrics.csv."""
     args = [*cmd, *budget_flags(opts), "--quiet"]
-    rc, err, seconds, rows = train(args, opts.timeout, opts.keep_runs)
+    rc, err, seconds, rows, phases = train(args, opts.timeout, opts.keep_runs)
     out = {"command": shlex.join(["python", *args]), "seconds": seconds}
     if rc != 0 or not rows:
         return {**out, "error": f"rc={rc}, {len(rows)} epochs; {last_line(err)}"}
+    if phases:  # the rest: imports, the loop's own host work, checkpoints
+        phases["the rest (imports, the loop, checkpoints)"] = seconds - sum(phases.values())
     last, wall_s = rows[-1], float(rows[-1]["wall_time"])
-    sums = {key: column_sum(rows, column) for key, column in SPLIT.items()}
-    return {**out, **sums, "epochs": len(rows), "wall_s": wall_s, "fits": int(float(last.get("shield_fits") or 0)),
-            "fit_share": sums["fit_s"] / wall_s if wall_s > 0 else None,
+    fit_s = column_sum(rows, "shield_fit_seconds")  # the loop's time on (or waiting for) the shield's fits
+    return {**out, "phases": phases, "epochs": len(rows), "wall_s": wall_s, "fit_s": fit_s,
+            "fits": int(float(last.get("shield_fits") or 0)), "fit_share": fit_s / wall_s if wall_s > 0 else None,
             "failed": int(float(last["cumulative_failures"])), "episodes": int(float(last["cumulative_episodes"]))}
 
 
@@ -168,8 +195,11 @@ def whole_runs(comps, pairs: int, opts) -> list[dict]:
                 runs.append(r)
         done = {(r["pair"], r["side"]): r for r in runs if "error" not in r}
         both = [p for p in range(1, pairs + 1) if (p, "PSPO") in done and (p, "PPO") in done]
-        keys = ("seconds", *SPLIT, "fits", "fit_share")
+        keys = ("seconds", "fit_s", "fits", "fit_share")
         med = {side: {k: median(done[p, side][k] for p in both) for k in keys} for side in ("PSPO", "PPO")}
+        for side in med:  # each phase's median over the pairs whose runs were probed
+            med[side]["phases"] = {name: median(done[p, side].get("phases", {}).get(name) for p in both)
+                                   for name in dict.fromkeys(n for p in both for n in done[p, side].get("phases", {}))}
         pspo_s, ppo_s = med["PSPO"]["seconds"], med["PPO"]["seconds"]
         out.append({"name": name, "pspo": shlex.join(["python", *pspo]), "ppo": shlex.join(["python", *ppo]),
                     "max_ratio": max_ratio, "runs": runs, "pairs": both, "median": med,
@@ -219,12 +249,12 @@ def whole_run_row(c: dict, r: dict) -> list:
     head = [c["name"], r["pair"], r["side"], f"{r['seconds']:.1f}"]
     if "error" in r:
         return head + [f"failed: {r['error']}"]
-    return head + [r["epochs"], f"{r['wall_s']:.1f}", *(f"{r[k]:.1f}" for k in ("collect_s", "update_s", "compile_s")),
-                   f"{r['fits']}, {r['fit_s']:.1f} ({fmt(r['fit_share'], '.1%')})", f"{r['failed']} / {r['episodes']}"]
+    return head + [r["epochs"], f"{r['wall_s']:.1f}", f"{r['fits']}, {r['fit_s']:.1f} ({fmt(r['fit_share'], '.1%')})",
+                   f"{r['failed']} / {r['episodes']}"]
 
 
 def build_report(ctx: dict) -> str:
-    L = ["# PSPO-JAX speed (issues 17 and 23)", "",
+    L = ["# PSPO-JAX speed (issues 17 and 41)", "",
          f"- date: {ctx['date']}",
          f"- command: `{ctx['command']}`",
          f"- machine: {ctx['platform']}, {ctx['cpus']} CPUs, jax backend {ctx['backend']}",
@@ -251,13 +281,19 @@ def build_report(ctx: dict) -> str:
                      *(fmt(c["median"][side]["seconds"], ".1f") for side in ("PSPO", "PPO")),
                      fmt(c["ratio"], ".2f"), joined(c["pair_ratios"], ".2f")] for c in ctx["whole"]))
         L += ["", "Every run, in the order run. From its metrics.csv: `wall_time`, the script's own clock from its "
-              "first epoch to its last; collect, update, compile and fit seconds summed over its epochs (compiles "
-              "happen inside both; fit s: the loop's time on the shield's fits, with background fitting its waits for "
-              "them, in collection but for the epoch's last fit, awaited at the update's end); fit share: fit s / "
-              "wall_time.", ""]
-        L += table(["comparison", "pair", "run", "process s", "epochs", "wall_time s", "collect s", "update s",
-                    "compile s", "fits, fit s (share)", "failed / episodes"], "lrlrrrrrrrl",
+              "first epoch to its last; fit s: the loop's time on the shield's fits summed over its epochs (with "
+              "background fitting, its waits for them); fit share: fit s / wall_time.", ""]
+        L += table(["comparison", "pair", "run", "process s", "epochs", "wall_time s", "fits, fit s (share)",
+                    "failed / episodes"], "lrlrrrrl",
                    (whole_run_row(c, r) for c in ctx["whole"] for r in c["runs"]))
+        names = list(dict.fromkeys(n for c in ctx["whole"] for side in ("PSPO", "PPO") for n in c["median"][side]["phases"]))
+        L += ["", "Where the seconds go, phase by phase: medians over the pairs of each side's process seconds, from "
+              "the run's own calls timed as it ran (`PHASES_PROBE`: its jitted calls less their compiles, its env "
+              "steps, the shield's and the dynamics model's host work); the rest is the process's other seconds.", ""]
+        L += table(["comparison", "run", "process s", *names], "ll" + "r" * (len(names) + 1),
+                   ([c["name"], side, fmt(c["median"][side]["seconds"], ".1f"),
+                     *(fmt(c["median"][side]["phases"].get(n), ".1f") for n in names)]
+                    for c in ctx["whole"] for side in ("PSPO", "PPO")))
     else:
         L.append("Not measured in this run (`--whole-runs 0`); `--whole-runs PAIRS` measures it (whole Table 2 "
                  "runs, tens of minutes a pair).")
@@ -265,7 +301,7 @@ def build_report(ctx: dict) -> str:
     L += [f"- Process start to the first env step of `python {shlex.join(cmd)}`, warm compilation cache: "
           f"median {fmt(median(ts), '.2f')} s ({joined(ts, '.2f')})" for cmd, ts in ctx.get("first_step", [])]
 
-    L += ["", "## Targets (issues 17 and 23)", "",
+    L += ["", "## Targets (issues 17 and 41)", "",
           "For a missed target, the last column says where the measured time went (medians over the pairs). "
           "What was done, and what is left for a decision because it would change results: README.md, "
           "section Performance.", ""]
@@ -276,14 +312,14 @@ def build_report(ctx: dict) -> str:
 
 
 def whole_run_gap(c: dict) -> str:
-    """Where a comparison's PSPO whole run spends its seconds, against PPO's (medians over its pairs)."""
+    """Where a comparison's PSPO whole run spends its seconds, against PPO's, phase by phase (medians over its pairs),
+    the largest differences first."""
     pspo, ppo = c["median"]["PSPO"], c["median"]["PPO"]
-    if pspo["seconds"] is None:
+    if pspo["seconds"] is None or not pspo.get("phases"):
         return ""
-    parts = {f"fitting ({pspo['fits']:.0f} fits)": lambda m: m["fit_s"], "compiles": lambda m: m["compile_s"],
-             "collection without fits": lambda m: m["collect_s"] - m["fit_s"], "update": lambda m: m["update_s"]}
+    gaps = sorted(pspo["phases"], key=lambda n: -((pspo["phases"][n] or 0) - (ppo["phases"].get(n) or 0)))
     return (f"of PSPO's {pspo['seconds']:.1f} s against PPO's {ppo['seconds']:.1f} s: "
-            + "; ".join(f"{label} {f(pspo):.1f} s against {f(ppo):.1f} s" for label, f in parts.items()))
+            + "; ".join(f"{n} {fmt(pspo['phases'][n], '.1f')} s against {fmt(ppo['phases'].get(n), '.1f')} s" for n in gaps))
 
 
 def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
@@ -291,8 +327,8 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
     targets are judged at the Table 2 budget only (n/a with --epochs or --steps-per-epoch)."""
     out, judged = [], not ctx.get("budget_override")
     if not ctx.get("whole"):
-        out.append((f"whole runs (section 1): the user's command <= {TARGET_USER_OVER_PPO}x its PPO ablation, PSPO+ "
-                    f"<= {TARGET_PLUS_OVER_PPO}x PPO on each env, shield fitting <= {TARGET_FIT_SHARE:.0%} of a PSPO "
+        out.append((f"whole runs (section 1): PSPO+ <= {TARGET_PLUS_OVER_PPO}x PPO on each env and at --epsilon 0.85, "
+                    f"shield fitting <= {TARGET_FIT_SHARE:.0%} of a PSPO "
                     "run's wall time", "n/a (not measured: --whole-runs PAIRS)", None, ""))
     for c in ctx.get("whole", []):
         pspo, ppo = c["median"]["PSPO"], c["median"]["PPO"]
@@ -317,7 +353,7 @@ def main(argv=None) -> None:
     add("--envs", nargs="+", default=list(PAPER_ENVS), metavar="ENV", help="environments (paper ids or gymnasium successors)")
     add("--out", default=os.path.join("benchmarks", "SPEED.md"), help="markdown file to write")
     add("--whole-runs", type=int, default=2, metavar="PAIRS", help="section 1: PAIRS pairs of whole runs of each "
-        "comparison (the user's LunarLanderContinuous command and PSPO+, each against PPO; tens of minutes a pair at "
+        "comparison (PSPO+ against PPO on each env and at LunarLanderContinuous --epsilon 0.85; tens of minutes a pair at "
         "the Table 2 budget); 0: the start-up timing (section 2) only")
     add("--epochs", type=int, help="section 1's runs: this many epochs instead of each env's Table 2 budget (a quick "
         "check: the targets are then not judged)")

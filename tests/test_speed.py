@@ -34,10 +34,12 @@ def test_whole_run_sums_where_the_time_goes_from_the_metrics_csv(monkeypatch):
              "compile_seconds": 0.5, "shield_fits": 5, "cumulative_failures": 7, "cumulative_episodes": 45}]
     commands = []
 
-    def fake_run(cmd, timeout):
+    def fake_run(cmd, timeout, env=None):
         commands.append(cmd)
         if "--variant" in cmd:
             return 1, "", "Traceback ...\nValueError: boom\n\n", 3.0
+        with open(env["PSPO_PHASES"], "w") as f:  # as the probe writes it at the script's exit
+            f.write('{"select_action": 5.0, "env": 2.0, "policy_phase": 1.0, "gae": 0.5, "compiles": 2.5}')
         os.makedirs(os.path.join(cmd[-1], "run1"))
         with open(os.path.join(cmd[-1], "run1", "metrics.csv"), "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -47,13 +49,17 @@ def test_whole_run_sums_where_the_time_goes_from_the_metrics_csv(monkeypatch):
 
     monkeypatch.setattr(speed, "run", fake_run)
     r = speed.whole_run(["pspo_discrete.py", "--env-id", "CartPole-v1"], TINY)
-    assert commands[0][1:-1] == ["pspo_discrete.py", "--env-id", "CartPole-v1", "--epochs", "1",
+    assert commands[0][1:3] == ["-c", speed.PHASES_PROBE]
+    assert commands[0][3:-1] == ["pspo_discrete.py", "--env-id", "CartPole-v1", "--epochs", "1",
                                  "--steps-per-epoch", "256", "--quiet", "--output-dir"]
     assert r["command"] == "python pspo_discrete.py --env-id CartPole-v1 --epochs 1 --steps-per-epoch 256 --quiet"
     assert {k: r[k] for k in ("seconds", "epochs", "wall_s", "fits", "failed", "episodes")} == \
         {"seconds": 20.0, "epochs": 2, "wall_s": 18.0, "fits": 5, "failed": 7, "episodes": 45}
-    assert [r[k] for k in ("collect_s", "update_s", "fit_s", "compile_s")] == pytest.approx([11.0, 5.5, 1.8, 2.5])
+    assert r["fit_s"] == pytest.approx(1.8)
     assert r["fit_share"] == pytest.approx(1.8 / 18.0)
+    assert {k: v for k, v in r["phases"].items() if v} == pytest.approx({
+        "action selection (pi, shield, recovery)": 5.0, "env steps": 2.0, "PPO update, GAE, values": 1.5,
+        "compiles": 2.5, "the rest (imports, the loop, checkpoints)": 20.0 - 11.0})
     failed = speed.whole_run(["pspo_discrete.py", "--variant", "plus"], argparse.Namespace(**{
         **vars(TINY), "epochs": None, "steps_per_epoch": None}))
     assert failed == {"command": "python pspo_discrete.py --variant plus --quiet", "seconds": 3.0,
@@ -72,9 +78,12 @@ def test_whole_runs_alternate_and_report_the_ratio_of_the_medians(capsys):
     assert runs[0]["command"] == f"python pspo_discrete.py --env-id CartPole-v1 --variant plus {budget}"
     assert runs[1]["command"] == f"python pspo_discrete.py --env-id CartPole-v1 --no-shield --no-aux {budget}"
     assert runs[1]["fits"] == 0 and runs[1]["fit_s"] == 0.0 and runs[0]["fit_share"] is not None
-    # The scripts write the columns the split of a run's time reads, and an epoch is collection + update.
-    assert all(0 < r["collect_s"] and 0 < r["update_s"] and r["collect_s"] + r["update_s"] <= r["wall_s"] + 1e-6
-               for r in runs)
+    # The probe timed every phase of both: they and the rest add up to the process seconds.
+    for r in runs:
+        assert set(r["phases"]) == {*speed.PHASES, "the rest (imports, the loop, checkpoints)"}
+        assert sum(r["phases"].values()) == pytest.approx(r["seconds"])
+        assert r["phases"]["action selection (pi, shield, recovery)"] > 0 and r["phases"]["env steps"] > 0
+    assert runs[0]["phases"]["aux phase and AuxUpdate"] > 0 and runs[1]["phases"]["aux phase and AuxUpdate"] == 0
     seconds = {(r["pair"], r["side"]): r["seconds"] for r in runs}
     pspo, ppo = ([seconds[p, side] for p in (1, 2)] for side in ("PSPO", "PPO"))
     assert c["pairs"] == [1, 2]
@@ -91,33 +100,35 @@ def test_whole_runs_alternate_and_report_the_ratio_of_the_medians(capsys):
     assert report.count("| CartPole-v1: PSPO+ | 2 | PPO | ") == 1  # every run has its row
     assert "Budget: `--epochs 1 --steps-per-epoch 256` (a quick check: the targets are not judged)." in report
     # At a budget other than Table 2's the targets are printed, not judged.
+    assert "| CartPole-v1: PSPO+ | PSPO | " in report.split("phase by phase")[1]  # the phases' table
     rows = {name: ok for name, _, ok, _ in speed.targets(ctx)}
     assert rows["CartPole-v1: PSPO+, `python pspo_discrete.py --env-id CartPole-v1 --variant plus`: "
-                "whole run <= 1.3x its PPO ablation's"] is None
+                "whole run <= 1.5x its PPO ablation's"] is None
 
 
 def fake_whole_run(seconds):
-    """A whole run of hand-made seconds: PSPO's per kind of command ("--variant" or "--epsilon") in the order
+    """A whole run of hand-made seconds: PSPO's per kind of command ("--epsilon" given or not) in the order
     run, PPO's from an iterator; PSPO fits 10 times for 1 s each."""
     def fake(cmd, opts):
         run = {"command": " ".join(cmd), "epochs": 2, "wall_s": 50.0, "failed": 1, "episodes": 9}
         if "--no-shield" in cmd:
-            return {**run, "seconds": next(seconds["PPO"]), "collect_s": 20.0, "update_s": 10.0, "fit_s": 0.0,
-                    "compile_s": 2.0, "fits": 0, "fit_share": 0.0}
-        kind = "--variant" if "--variant" in cmd else "--epsilon"
-        return {**run, "seconds": seconds[kind].pop(0), "collect_s": 40.0, "update_s": 15.0, "fit_s": 10.0,
-                "compile_s": 3.0, "fits": 10, "fit_share": 0.2 if kind == "--epsilon" else 0.05}
+            return {**run, "seconds": next(seconds["PPO"]), "fit_s": 0.0, "fits": 0, "fit_share": 0.0,
+                    "phases": {"action selection (pi, shield, recovery)": 5.0, "env steps": 10.0, "compiles": 2.0}}
+        kind = "--epsilon" if "--epsilon" in cmd else "--variant"
+        return {**run, "seconds": seconds[kind].pop(0), "fit_s": 10.0, "fits": 10,
+                "fit_share": 0.2 if kind == "--epsilon" else 0.05,
+                "phases": {"action selection (pi, shield, recovery)": 30.0, "env steps": 10.0, "compiles": 3.0}}
     return fake
 
 
 def test_whole_run_targets_at_the_table2_budget(monkeypatch):
     """Medians over the pairs where both runs finished, the ratios' and fit shares' targets met or missed."""
-    seconds = {"--variant": [50.0, 56.0], "--epsilon": [124.0, 130.0], "PPO": iter([40.0, 50.0, 100.0, 100.0, 30.0, 40.0])}
+    seconds = {"--variant": [50.0, 56.0], "--epsilon": [160.0, 170.0], "PPO": iter([40.0, 50.0, 100.0, 100.0, 30.0, 40.0])}
     monkeypatch.setattr(speed, "whole_run", fake_whole_run(seconds))
-    cartpole, user, plus_llc = comparisons("CartPole-v1", "LunarLanderContinuous-v2")
-    assert user[1:3] == (["pspo_continuous.py", "--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85"],
-                         ["pspo_continuous.py", "--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85",
-                          "--no-shield", "--no-aux"])
+    cartpole, plus_llc, user = comparisons("CartPole-v1", "LunarLanderContinuous-v2")
+    assert user[1:3] == (["pspo_continuous.py", "--env-id", "LunarLanderContinuous-v2", "--variant", "plus", "--epsilon",
+                          "0.85"], ["pspo_continuous.py", "--env-id", "LunarLanderContinuous-v2", "--epsilon", "0.85",
+                                    "--no-shield", "--no-aux"])
     whole = speed.whole_runs([cartpole, user], 2, None)
     seconds["--variant"] = [90.0]
     fake, calls = speed.whole_run, []
@@ -129,21 +140,20 @@ def test_whole_run_targets_at_the_table2_budget(monkeypatch):
     monkeypatch.setattr(speed, "whole_run", first_fails)
     plus_cp, user, plus_llc = whole + speed.whole_runs([plus_llc], 2, None)
     assert [r["side"] for r in plus_llc["runs"]] == ["PSPO", "PPO", "PPO", "PSPO"]
-    assert (plus_cp["ratio"], user["ratio"]) == (53.0 / 45.0, 127.0 / 100.0)
+    assert (plus_cp["ratio"], user["ratio"]) == (53.0 / 45.0, 165.0 / 100.0)
     assert plus_cp["pair_ratios"] == [50.0 / 40.0, 56.0 / 50.0]
     assert plus_llc["pairs"] == [2] and plus_llc["ratio"] == 90.0 / 40.0 and plus_llc["pair_ratios"] == [90.0 / 40.0]
     rows = {name: (measured, ok, why) for name, measured, ok, why in speed.targets({"whole": [plus_cp, user, plus_llc]})}
-    user_row = rows["LunarLanderContinuous-v2: the user's command, `python pspo_continuous.py --env-id "
-                    "LunarLanderContinuous-v2 --epsilon 0.85`: whole run <= 1.2x its PPO ablation's"]
-    assert user_row == ("127.0 / 100.0 s = 1.27x", False,
-                        "of PSPO's 127.0 s against PPO's 100.0 s: fitting (10 fits) 10.0 s against 0.0 s; "
-                        "compiles 3.0 s against 2.0 s; collection without fits 30.0 s against 20.0 s; "
-                        "update 15.0 s against 10.0 s")
+    user_row = rows["LunarLanderContinuous-v2: PSPO+ --epsilon 0.85, `python pspo_continuous.py --env-id "
+                    "LunarLanderContinuous-v2 --variant plus --epsilon 0.85`: whole run <= 1.5x its PPO ablation's"]
+    assert user_row == ("165.0 / 100.0 s = 1.65x", False,  # the phases, the largest difference first
+                        "of PSPO's 165.0 s against PPO's 100.0 s: action selection (pi, shield, recovery) 30.0 s "
+                        "against 5.0 s; compiles 3.0 s against 2.0 s; env steps 10.0 s against 10.0 s")
     assert rows["CartPole-v1: PSPO+, `python pspo_discrete.py --env-id CartPole-v1 --variant plus`: "
-                "whole run <= 1.3x its PPO ablation's"][:2] == ("53.0 / 45.0 s = 1.18x", True)
+                "whole run <= 1.5x its PPO ablation's"][:2] == ("53.0 / 45.0 s = 1.18x", True)
     assert rows["LunarLanderContinuous-v2: PSPO+, `python pspo_continuous.py --env-id LunarLanderContinuous-v2 "
-                "--variant plus`: whole run <= 1.3x its PPO ablation's"][1] is False
-    assert rows["LunarLanderContinuous-v2: the user's command: shield fitting <= 10% of the PSPO run's wall time"][:2] \
+                "--variant plus`: whole run <= 1.5x its PPO ablation's"][1] is False
+    assert rows["LunarLanderContinuous-v2: PSPO+ --epsilon 0.85: shield fitting <= 10% of the PSPO run's wall time"][:2] \
         == ("20.0%", False)
     assert rows["CartPole-v1: PSPO+: shield fitting <= 10% of the PSPO run's wall time"][:2] == ("5.0%", True)
 
