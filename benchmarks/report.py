@@ -96,7 +96,8 @@ def run_summary(m: dict[str, np.ndarray], last: int = LAST_EPOCHS) -> dict[str, 
             "failure_fraction": failures / episodes if episodes > 0 else math.nan,
             "final_return": _nanmean(m.get("episodic_return", [])[-last:]),
             "eval_return": _last_finite(m.get("eval_return", [])),
-            "eval_failure_rate": _last_finite(m.get("eval_failure_rate", []))}
+            "eval_failure_rate": _last_finite(m.get("eval_failure_rate", [])),
+            "wall_time": _last_finite(m.get("wall_time", []))}
 
 
 def mean_std(values) -> tuple[float, float, int]:
@@ -572,14 +573,15 @@ def screen_section(w, screen_root: str, cells: dict) -> None:
     w("## Screening runs\n")
     w(f"Short runs under `{display_path(screen_root)}`, each cell against the `ppo` and `pspo` cells of its steps per "
       "epoch cut at its budget (the last epoch, which all its seeds must share). Ratio = failed(cell) / failed(base); "
-      f"Welch t as above. Final return: over the budget's last {SCREEN_LAST_EPOCHS} epochs (PPO's too).\n")
+      f"Welch t as above. Final return: over the budget's last {SCREEN_LAST_EPOCHS} epochs (PPO's too). Wall s: the "
+      "seeds' mean `wall_time`, as run (two at a time, beside other work: compare only cells run together).\n")
     rows = []
     for env, c in sorted(screened, key=cell_rank):
         rs = screened[(env, c)]
         budgets = sorted({(int(r.metrics["epoch"][-1]), r.budget[1]) for r in rs}, key=str)
         if len(budgets) > 1:
             rows.append([env, f"`{c}`", len(rs), budget_txt(budgets) + " ⚠ the seeds' budgets differ: not compared"]
-                        + ["-"] * 6)
+                        + ["-"] * 7)
             continue
         (epoch, steps), s = budgets[0], aggregate([run_summary(r.metrics, SCREEN_LAST_EPOCHS) for r in rs])
         row, ppo_return = [env, f"`{c}`", len(rs), budget_txt(budgets), fmt(*s["failures"][:2])], math.nan
@@ -592,9 +594,9 @@ def screen_section(w, screen_root: str, cells: dict) -> None:
             bs = aggregate(base)
             row += [f"{fmt(*bs['failures'][:2])} ({len(base)})", f"{ratio(s, bs)}, {tfmt(welch_t(s, bs))}"]
             ppo_return = bs["final_return"][0] if b == "ppo" else ppo_return
-        rows.append(row + [f"{fmt(s['final_return'][0])} / {fmt(ppo_return)}"])
+        rows.append(row + [f"{fmt(s['final_return'][0])} / {fmt(ppo_return)}", fmt(s["wall_time"][0], digits=0)])
     table(w, "environment | cell | n | budget (epochs × steps) | failed | PPO failed (n) | ratio, Welch t vs PPO "
-          "| PSPO failed (n) | ratio, Welch t vs PSPO | final return cell / PPO", rows,
+          "| PSPO failed (n) | ratio, Welch t vs PSPO | final return cell / PPO | wall s", rows,
           "No finished screening run yet.")
     runs_and_commands(w, screen_root, runs, "###", "screening ")
 

@@ -470,7 +470,8 @@ def test_report_screening_runs_by_hand(tmp_path, capsys):
         json.dump(dict(cfg, steps_per_epoch=2000), f)
     make_cell(root, env, "pspo", [rows(10, 8), rows(10, 9)])
     cell = "pspo_plus_substitute-updatedrop"
-    make_cell(screen, env, cell, [[dict(r, episodic_return=3.0) for r in rows(6, k)] for k in (5, 7)])
+    make_cell(screen, env, cell, [[dict(r, episodic_return=3.0, wall_time=w * r["epoch"]) for r in rows(6, k)]
+                                  for k, w in ((5, 2.0), (7, 3.0))])  # wall time at epoch 6: 12 and 18 s
     make_cell(screen, env, "pspo_plus_odd", [rows(6, 1), rows(8, 1)])
     make_cell(screen, "LunarLander-v2", "pspo_plus_x", [rows(6, 1)])
     with open(os.path.join(screen, "grid_commands.jsonl"), "w") as f:
@@ -484,7 +485,7 @@ def test_report_screening_runs_by_hand(tmp_path, capsys):
     # Returns over epochs 2-6: the cell 3.0; PPO mean(2..6) + seed = 5, 6, 7 -> 6.0.
     t_ppo, t_pspo = welch([30, 42], [60, 72, 84]), welch([30, 42], [48, 54])
     assert (f"| {env} | `{cell}` | 2 | 6 × 4000 | 36.0 ± 8.5 | 72.0 ± 12.0 (3) | 0.50, {t_ppo:+.1f} | "
-            f"51.0 ± 4.2 (2) | {36 / 51:.2f}, {t_pspo:+.1f} | 3.0 / 6.0 |") in section
+            f"51.0 ± 4.2 (2) | {36 / 51:.2f}, {t_pspo:+.1f} | 3.0 / 6.0 | 15 |") in section
     assert f"| {env} | `pspo_plus_odd` | 2 | 6 × 4000, 8 × 4000 ⚠ the seeds' budgets differ" in section
     assert ("| LunarLander-v2 | `pspo_plus_x` | 1 | 6 × 4000 | 6.0 | no `ppo` run of 6 × 4000 or longer | - "
             "| no `pspo` run of 6 × 4000 or longer | - | 4.0 / - |") in section  # return mean(2..6)
