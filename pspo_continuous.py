@@ -106,10 +106,6 @@ class Args:
     this run's transitions checks the action about to run followed by pi's greedy actions, and where that
     path is predicted to break the constraint, the first action of a sequence predicted to stay safe
     longer runs instead (shield/recovery.py). Default: the variant's (paper: none, plus: model)"""
-    recovery_horizon: int = 50
-    """--recovery model: steps the model looks ahead, in its check of pi's path and in each plan (a multiple of 5)"""
-    recovery_sequences: int = 32
-    """--recovery model: random held-block action sequences a plan compares, beside pi's candidates and constant actions"""
     substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
@@ -250,7 +246,7 @@ def validate(args: Args):
     require(args.substitute_gae == "continue" or args.substitute_update != "paper",
             "--substitute-gae terminal (plus' default) ends pi's episode in the proposal's failure: with --substitute-update "
             "penalty, both or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
-    refusal = recovery_refusal(spec, args)
+    refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
     if args.evaluate is None:
         check_output_dir(args.output_dir)
@@ -325,11 +321,11 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
     """Algo 1 L6-15 for E envs at once: draw K = `num_candidates` actions per env from pi, query the
     compiled shield on the rows [obs, clipped candidate], take the first allowed candidate
     (fallback: the first). The first candidate of every env is queried first; the other K - 1 only of
-    the envs whose first is blocked (the same answer, at ~K times less cost where nothing is blocked, which
-    is most steps). `greedy_first` (--evaluate --eval-shield): the first candidate is the mean action.
-    beyond the paper (--recovery model): `recovery` = (dynamics model arrays, EnvSpec, pi's greedy action of
-    an observation, recover's keywords): where the model predicts the executed action's path breaks the
-    constraint, the recovery planner's action may run.
+    the envs whose first is blocked (the answer is the same, and the query costs ~K times less on the
+    steps where nothing is blocked, which are most of them). `greedy_first`
+    (--evaluate --eval-shield): the first candidate is the mean action. beyond the paper (--recovery model):
+    `recovery` = (dynamics model arrays, EnvSpec, pi's greedy action of an observation): where the model
+    predicts the executed action's path breaks the constraint, the recovery planner's action may run.
 
     Returns
       sampled    (E, A)    the chosen candidate as sampled (unclipped): EB stores it for PPO;
@@ -359,9 +355,9 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
     sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
     executed = jnp.take_along_axis(clipped, idx[:, None, None], axis=1)[:, 0]
     if recovery is not None:
-        dynamics, spec, greedy, reach = recovery
+        dynamics, spec, greedy = recovery
         executed, planned = recover(dynamics, obs, candidates, executed, jax.random.fold_in(key, 1), spec, greedy,
-                                    low=low, high=high, **reach)
+                                    low=low, high=high)
         sampled = jnp.where(planned[:, None], executed, sampled)  # the planner's action is its own sample
     return sampled, executed, gaussian_log_prob(mean, log_std, sampled), candidates, blocked, fallback
 
@@ -528,8 +524,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         key, sub = jax.random.split(key)
         sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
             mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield,
-            recovery=(dynamics, spec, lambda s: jnp.clip(actor.apply(actor_params, s)[0], low, high),
-                      {"horizon": args.recovery_horizon, "sequences": args.recovery_sequences})
+            recovery=(dynamics, spec, lambda s: jnp.clip(actor.apply(actor_params, s)[0], low, high))
             if args.recovery == "model" else None)
         return sampled, executed, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 

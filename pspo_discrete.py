@@ -100,10 +100,6 @@ class Args:
     this run's transitions checks the action about to run followed by pi's greedy actions, and where that
     path is predicted to break the constraint, the first action of a sequence predicted to stay safe
     longer runs instead (shield/recovery.py). Default: the variant's (paper: none, plus: model)"""
-    recovery_horizon: int = 50
-    """--recovery model: steps the model looks ahead, in its check of pi's path and in each plan (a multiple of 5)"""
-    recovery_sequences: int = 32
-    """--recovery model: random held-block action sequences a plan compares, beside pi's candidates and constant actions"""
     substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
@@ -232,7 +228,7 @@ def validate(args: Args):
     require(args.substitute_gae == "continue" or args.substitute_update != "paper",
             "--substitute-gae terminal (plus' default) ends pi's episode in the proposal's failure: with --substitute-update "
             "penalty, both or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
-    refusal = recovery_refusal(spec, args)
+    refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
     if args.evaluate is None:
         check_output_dir(args.output_dir)
@@ -436,8 +432,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         action = jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0]
         if args.recovery == "model":  # beyond the paper: where pi's predicted path breaks, the planner's action
             greedy = lambda s: jnp.argmax(actor.apply(actor_params, s), axis=-1)
-            action, _ = recover(dynamics, obs, candidates, action, jax.random.fold_in(sub, 1), spec, greedy, n_actions,
-                                horizon=args.recovery_horizon, sequences=args.recovery_sequences)
+            action, _ = recover(dynamics, obs, candidates, action, jax.random.fold_in(sub, 1), spec, greedy, n_actions)
         logp, _ = log_prob_entropy(logits, action)
         return action, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 

@@ -4,7 +4,7 @@ The forest learns risk under the behaviour policy, so where staying safe takes s
 steps (the landers' corridor) it flags doomed states without saying which action saves them
 (results/README.md). This adds model predictive shielding: a dynamics model fitted to the run's
 own transitions checks, at every step, the action about to run followed by pi's own greedy actions
-for a horizon of steps (--recovery-horizon, HORIZON by default). Where that path is predicted to break the env's Table 1 constraint, a planner
+for HORIZON steps. Where that path is predicted to break the env's Table 1 constraint, a planner
 compares it with other sequences: each of pi's other candidates followed by pi, constant actions,
 and random held action blocks (a lander tilts, then thrusts). The first action of
 the sequence predicted to stay safe longest runs; the checked path comes first, so it wins ties and
@@ -26,7 +26,7 @@ import optax
 from shield.envs import EnvSpecError
 from shield.forest import on_rows
 
-HORIZON, BLOCK, SEQUENCES = 50, 5, 32  # defaults: 32 sampled sequences of 10 held blocks of 5 steps per state
+HORIZON, BLOCK, SEQUENCES = 50, 5, 32  # 32 sampled sequences of 10 held blocks of 5 steps per state
 LAYERS, HIDDEN = 1, 128  # the model: one hidden layer, ~7x fewer multiply-adds a planning step than two
 HELD_GRID = 27  # continuous: every action of {low, middle, high}^A held throughout, if there are at most this many
 
@@ -47,17 +47,9 @@ def traced_constraint(spec):
     return safe
 
 
-def recovery_refusal(spec, args) -> str | None:
-    """Why a script's recovery options (`args`: --recovery, --recovery-horizon, --recovery-sequences, --shield)
-    cannot run with this env, in one line; None if they can."""
-    if args.recovery_horizon <= 0 or args.recovery_horizon % BLOCK:
-        return f"--recovery-horizon must be a positive multiple of {BLOCK} (the planner's held blocks), got " \
-               f"{args.recovery_horizon}"
-    if args.recovery_sequences <= 0:
-        return f"--recovery-sequences must be positive, got {args.recovery_sequences}"
-    if args.recovery != "model":
-        return None
-    if not args.shield:
+def recovery_refusal(spec, shield: bool) -> str | None:
+    """Why --recovery model cannot run with this env and --shield setting, in one line; None if it can."""
+    if not shield:
         return "--recovery model (--variant plus sets it) keeps its dynamics model in the shield: not with --no-shield " \
                "(add --recovery none)"
     try:
@@ -84,29 +76,27 @@ def predict_next(arrays, obs, actions, n_actions=None):
     return obs + _Net(obs.shape[-1]).apply(arrays["params"], x) * arrays["d_std"] + arrays["d_mean"]
 
 
-def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, high=None, rows=None, horizon=HORIZON,
-         sequences=SEQUENCES):
+def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, high=None, rows=None):
     """For E states (E, D) and pi's candidates (E, K[, A]): the first action of the sequence with the most
     predicted safe steps (E[, A]), and that count (E,). Sequence k < K is candidate k, then `policy`
     (pi's greedy action) in every predicted state; then K sequences that hold candidate k for a block,
     then random blocks; then constant sequences (discrete: one per action; continuous: `held_actions`);
-    the rest random blocks: `sequences` block sequences (candidate-led ones included) of `horizon` steps.
-    `rows` (R,): plan for those of the E states only, (R[, A]) and (R,); their random blocks are drawn for
-    all E, so a state's plan is the same whichever others are planned with it."""
-    safe, E, K, B = traced_constraint(spec), obs.shape[0], candidates.shape[1], horizon // BLOCK
-    L = min(K, sequences)  # candidates that lead a held-block sequence
+    the rest random blocks. `rows` (R,): plan for those of the E states only, (R[, A]) and (R,); their random
+    blocks are drawn for all E, so a state's plan is the same whichever others are planned with it."""
+    safe, E, K, B = traced_constraint(spec), obs.shape[0], candidates.shape[1], HORIZON // BLOCK
+    L = min(K, SEQUENCES)  # candidates that lead a held-block sequence
     if n_actions:
-        blocks = jax.random.randint(key, (E, sequences, B), 0, n_actions)
+        blocks = jax.random.randint(key, (E, SEQUENCES, B), 0, n_actions)
         held = jnp.arange(n_actions)
     else:
-        blocks = jax.random.uniform(key, (E, sequences, B, low.shape[0]), minval=low, maxval=high)
+        blocks = jax.random.uniform(key, (E, SEQUENCES, B, low.shape[0]), minval=low, maxval=high)
         candidates, held = jnp.clip(candidates, low, high), held_actions(low, high)
     if rows is not None:
         obs, candidates, blocks = obs[rows], candidates[rows], blocks[rows]
     E = obs.shape[0]
     constant = jnp.broadcast_to(held[None, :, None], (E, held.shape[0], B) + held.shape[1:])
     blocks = jnp.concatenate([blocks[:, :L].at[:, :, 0].set(candidates[:, :L]), constant, blocks[:, L:]], axis=1)
-    led = jnp.broadcast_to(candidates[:, :, None], (E, K, horizon) + candidates.shape[2:])  # pi takes over below
+    led = jnp.broadcast_to(candidates[:, :, None], (E, K, HORIZON) + candidates.shape[2:])  # pi takes over below
     actions = jnp.concatenate([led, jnp.repeat(blocks, BLOCK, axis=2)], axis=1)  # (E, S, H[, A])
 
     def step(carry, x):
@@ -119,7 +109,7 @@ def plan(arrays, obs, candidates, key, spec, policy, n_actions=None, low=None, h
 
     start = jnp.broadcast_to(obs[:, None], (E, actions.shape[1], obs.shape[-1]))
     init = (start, jnp.ones(start.shape[:2], bool), jnp.zeros(start.shape[:2], jnp.int32))
-    (_, _, n_safe), _ = jax.lax.scan(step, init, (jnp.moveaxis(actions, 2, 0), jnp.arange(horizon)))
+    (_, _, n_safe), _ = jax.lax.scan(step, init, (jnp.moveaxis(actions, 2, 0), jnp.arange(HORIZON)))
     best = jnp.argmax(n_safe, axis=1)  # the first maximum: the earliest sequence where several tie
     return actions[jnp.arange(E), best, 0], n_safe[jnp.arange(E), best]
 
@@ -137,8 +127,8 @@ def held_actions(low, high):
     return jnp.concatenate([mid[None], ends])
 
 
-def path_safe_steps(arrays, obs, first, policy, spec, n_actions=None, horizon=HORIZON):
-    """The model's check (E,): predicted safe steps (of `horizon`) of `first`, then `policy` in every predicted state."""
+def path_safe_steps(arrays, obs, first, policy, spec, n_actions=None):
+    """The model's check (E,): predicted safe steps of `first`, then `policy` in every predicted state."""
     safe = traced_constraint(spec)
 
     def step(carry, _):
@@ -148,23 +138,22 @@ def path_safe_steps(arrays, obs, first, policy, spec, n_actions=None, horizon=HO
         return (s, policy(s), alive, n_safe + alive), None
 
     init = (obs, first, jnp.ones(obs.shape[0], bool), jnp.zeros(obs.shape[0], jnp.int32))
-    return jax.lax.scan(step, init, None, length=horizon)[0][3]
+    return jax.lax.scan(step, init, None, length=HORIZON)[0][3]
 
 
-def recover(arrays, obs, candidates, executed, key, spec, policy, n_actions=None, low=None, high=None, horizon=HORIZON,
-            sequences=SEQUENCES):
+def recover(arrays, obs, candidates, executed, key, spec, policy, n_actions=None, low=None, high=None):
     """`executed` (E[, A]) with the planner's action in the rows it improves, and the mask of those rows.
     The model checks every env's path (`executed`, then `policy`); every env whose path breaks the
-    constraint within `horizon` steps is planned for (`plan`, with `sequences` block sequences), and a plan
-    replaces `executed` only where it is predicted safe for longer. The planner runs only for the envs whose
-    path breaks (`on_rows`), and not before the model's first fit."""
-    n_path = path_safe_steps(arrays, obs, executed, policy, spec, n_actions, horizon)
-    breaks = (n_path < horizon) & arrays["ready"]
+    constraint within HORIZON steps is planned for, and a plan replaces `executed` only where it is
+    predicted safe for longer. The planner runs only for the envs whose path breaks (`on_rows`), and not
+    before the model's first fit."""
+    n_path = path_safe_steps(arrays, obs, executed, policy, spec, n_actions)
+    breaks = (n_path < HORIZON) & arrays["ready"]
     # the executed action leads the candidates, so its own path is sequence 0 and wins every tie
     led = candidates.at[:, 0].set(executed)
 
     def planned(rows):
-        action, n_safe = plan(arrays, obs, led, key, spec, policy, n_actions, low, high, rows, horizon, sequences)
+        action, n_safe = plan(arrays, obs, led, key, spec, policy, n_actions, low, high, rows=rows)
         changed = action != executed[rows] if n_actions else (action != executed[rows]).any(-1)
         return action, (n_safe > n_path[rows]) & breaks[rows] & changed  # a plan that keeps the action is none
 
