@@ -162,8 +162,8 @@ def on_rows(mask: jax.Array, fn, default):
     (E, ...) arrays that the other rows keep. The rows are gathered into the smallest of `slot_sizes(E)`
     that holds them, so the work grows with the rows that need it; `fn(rows)` gets their indices (R,),
     padded with E (out of range: a gather there reads row E - 1, a scatter drops it), and returns (R, ...)
-    arrays. Exact as long as `fn` treats each row on its own. No row: `default` itself, at no cost
-    (lax.switch with the no-op branch first, which XLA's CPU backend runs without copying operands)."""
+    arrays. Exact as long as `fn` treats each row on its own. No row: `default` itself, and `fn` does not run
+    (lax.switch, the no-op branch first)."""
     E = mask.shape[0]
     sizes = slot_sizes(E)
 
