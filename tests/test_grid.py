@@ -157,6 +157,7 @@ SEED2 = rows_for([2.0 * e for e in range(1, 13)], [4 * e for e in range(1, 13)][
 def test_run_summary_and_aggregate_by_hand(tmp_path):
     s1 = report.run_summary(report.read_metrics(make_run(str(tmp_path / "s1"), rows=SEED1) + "/metrics.csv"))
     s2 = report.run_summary(report.read_metrics(make_run(str(tmp_path / "s2"), rows=SEED2) + "/metrics.csv"))
+    assert math.isnan(s1.pop("wall_time")) and math.isnan(s2.pop("wall_time"))  # these rows have no wall_time
     # seed 1: last 10 epochs are 3..12, epoch 12 has no episode: mean(3..11) = 7; evaluation: the last non-empty
     assert s1 == {"failures": 30, "episodes": 60, "failure_fraction": 0.5, "final_return": 7.0, "eval_return": 20.0,
                   "eval_failure_rate": 0.5}
