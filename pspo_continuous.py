@@ -1,12 +1,12 @@
 """Phasic Safety-Oriented Policy Optimization (PSPO) for continuous actions: InvertedPendulum,
 LunarLanderContinuous.
 
-Reads top to bottom like Algorithm 1 of the paper (../shared/paper/pspo-paper.txt); comments
-"L5-28" point at its line numbers. Each epoch: data collection under the learned shield (L5-28),
-the PPO policy phase (L29-33), the auxiliary policy phase (L34-38) and AuxUpdate, the distillation
-of the auxiliary policy into the actor (L39-42). It mirrors pspo_discrete.py section by section;
-what differs is the policy (a diagonal Gaussian) and the shield (features [observation, action],
-binary label, GUIDE 1.4).
+Reads top to bottom like Algorithm 1 of the paper ("Safe Reinforcement Learning through Phasic Safety
+Oriented Policy Optimization"); comments "L5-28" point at its line numbers. Each epoch: data collection
+under the learned shield (L5-28), the PPO policy phase (L29-33), the auxiliary policy phase (L34-38) and
+AuxUpdate, the distillation of the auxiliary policy into the actor (L39-42). It mirrors pspo_discrete.py
+section by section; what differs is the policy (a diagonal Gaussian) and the shield (features
+[observation, action], binary label, docs/decisions.md 1.4).
 
 Two action spaces meet here; every buffer says which one it holds:
   * the action *as sampled* from the Gaussian (unclipped): its log-prob is what PPO's ratio needs,
@@ -557,7 +557,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         return actor_state, critic_state, key, m
 
     def aux_phase(snapshot, critic_params, eb, ub, penalty, key):
-        """Algo 1 L34-38 (GUIDE 1.9): pi_aux starts as a copy of the actor and is trained with the
+        """Algo 1 L34-38 (docs/decisions.md 1.9): pi_aux starts as a copy of the actor and is trained with the
         PPO loss on EB + UB. A UB sample is a one-step terminal transition with return PENALTY:
         advantage PENALTY - V(s). Old log-probs come from the actor snapshot, of the actions as
         sampled (unclipped); advantages are normalised jointly over the valid EB + UB rows. `ub`
@@ -590,7 +590,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         return args.num_minibatches + ub["obs"].shape[0] // (N // args.num_minibatches)
 
     def aux_update(snapshot, aux_params, obs, in_ub, ub_count, key):
-        """Algo 1 L39-42 (GUIDE 1.10): minimise KL(target || pi) over the EB states, where target is
+        """Algo 1 L39-42 (docs/decisions.md 1.10): minimise KL(target || pi) over the EB states, where target is
         pi_aux on states that appear in UB and the pre-phase actor snapshot elsewhere, both frozen.
         The log-std is shared by all states, so the UB states pull it towards pi_aux's in proportion.
         beyond the paper (distill_ub_weight = multiplicity): a UB state weighs its number of UB rows."""
@@ -722,7 +722,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             eb_executed[t] = executed
             eb_rewards[t], eb_terminated[t], eb_dones[t], eb_failed[t] = reward, terminated, done, unsafe
             cand_buf[t], blocked_buf[t], fallback_buf[t] = cands, blocked, fallback
-            if truncated.any():  # time limit: bootstrap from V(final_obs), never a failure (GUIDE 1.6)
+            if truncated.any():  # time limit: bootstrap from V(final_obs), never a failure (docs/decisions.md 1.6)
                 final = np.stack([info["final_obs"][i] if has_final[i] else next_obs[i] for i in range(E)])
                 eb_next_values[t] = np.where(truncated, np.asarray(value_jit(critic_state.params, final)), 0.0)
             else:

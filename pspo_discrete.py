@@ -1,9 +1,9 @@
 """Phasic Safety-Oriented Policy Optimization (PSPO) for discrete actions: CartPole, LunarLander.
 
-Reads top to bottom like Algorithm 1 of the paper (../shared/paper/pspo-paper.txt); comments
-"L5-28" point at its line numbers. Each epoch: data collection under the learned shield (L5-28),
-the PPO policy phase (L29-33), the auxiliary policy phase (L34-38) and AuxUpdate, the distillation
-of the auxiliary policy into the actor (L39-42).
+Reads top to bottom like Algorithm 1 of the paper ("Safe Reinforcement Learning through Phasic Safety
+Oriented Policy Optimization"); comments "L5-28" point at its line numbers. Each epoch: data collection
+under the learned shield (L5-28), the PPO policy phase (L29-33), the auxiliary policy phase (L34-38) and
+AuxUpdate, the distillation of the auxiliary policy into the actor (L39-42).
 
     python pspo_discrete.py                          # the paper's CartPole-v1 experiment
     python pspo_discrete.py --env-id LunarLander-v2  # the LunarLander one
@@ -465,7 +465,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         return actor_state, critic_state, key, m
 
     def aux_phase(snapshot, critic_params, eb, ub, penalty, key):
-        """Algo 1 L34-38 (GUIDE 1.9): pi_aux starts as a copy of the actor and is trained with the
+        """Algo 1 L34-38 (docs/decisions.md 1.9): pi_aux starts as a copy of the actor and is trained with the
         PPO loss on EB + UB. A UB sample is a one-step terminal transition with return PENALTY:
         advantage PENALTY - V(s). Old log-probs come from the actor snapshot; advantages are
         normalised jointly over the valid EB + UB rows. `ub` is padded; `mask` marks real rows."""
@@ -496,7 +496,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         return args.num_minibatches + ub["obs"].shape[0] // (N // args.num_minibatches)
 
     def aux_update(snapshot, aux_params, obs, in_ub, ub_count, key):
-        """Algo 1 L39-42 (GUIDE 1.10): minimise KL(target || pi) over the EB states, where target is
+        """Algo 1 L39-42 (docs/decisions.md 1.10): minimise KL(target || pi) over the EB states, where target is
         pi_aux on states that appear in UB and the pre-phase actor snapshot elsewhere, both frozen.
         beyond the paper (distill_ub_weight = multiplicity): a UB state weighs its number of UB rows."""
         target = jnp.where(in_ub[:, None], actor.apply(aux_params, obs), actor.apply(snapshot, obs))
@@ -621,7 +621,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             eb_obs[t], eb_actions[t], eb_logp[t], eb_values[t] = obs, action, logp, value
             eb_rewards[t], eb_terminated[t], eb_dones[t], eb_failed[t] = reward, terminated, done, unsafe
             cand_buf[t], blocked_buf[t], fallback_buf[t] = cands, blocked, fallback
-            if truncated.any():  # time limit: bootstrap from V(final_obs), never a failure (GUIDE 1.6)
+            if truncated.any():  # time limit: bootstrap from V(final_obs), never a failure (docs/decisions.md 1.6)
                 final = np.stack([info["final_obs"][i] if has_final[i] else next_obs[i] for i in range(E)])
                 eb_next_values[t] = np.where(truncated, np.asarray(value_jit(critic_state.params, final)), 0.0)
             else:

@@ -8,7 +8,7 @@ actions; from --update-after on, every --update-every env steps run --update-eve
 one jitted `lax.scan`. An "epoch" is --steps-per-epoch env steps, so the metrics line up with PSPO's
 epoch by epoch (Table 2 counts episodes and failures over the same budget).
 
-Truncation (GUIDE 1.6): the critic target bootstraps on a time-limit truncation and not on a
+Truncation (docs/decisions.md 1.6): the critic target bootstraps on a time-limit truncation and not on a
 termination (failure or native end): y = r + gamma (1 - terminated) (min Q_targ(s', a') - alpha log pi(a'|s')),
 with s' the true next observation (info["final_obs"] where the episode ended, SAME_STEP autoreset).
 

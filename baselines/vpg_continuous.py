@@ -345,7 +345,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
             done = terminated | truncated
             buf_obs[t], buf_actions[t], buf_logp[t], buf_values[t] = obs, sampled, logp, value
             buf_rewards[t], buf_terminated[t], buf_dones[t] = reward, terminated, done
-            if truncated.any():  # time limit: bootstrap from V(final_obs), never a failure (GUIDE 1.6)
+            if truncated.any():  # time limit: bootstrap from V(final_obs), never a failure (docs/decisions.md 1.6)
                 final = np.stack([info["final_obs"][i] if has_final[i] else next_obs[i] for i in range(E)])
                 buf_next_values[t] = np.where(truncated, np.asarray(value_jit(critic_state.params, final)), 0.0)
             else:

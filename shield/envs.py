@@ -74,7 +74,7 @@ def _pole_safe(o: Mapping[str, float]) -> bool:
 
 
 def _lander_safe(o: Mapping[str, float]) -> bool:
-    # GUIDE 1.7: the printed (Angle > -1 v Angle < 1) is a tautology; read it as -1 < Angle < 1
+    # docs/decisions.md 1.7: the printed (Angle > -1 v Angle < 1) is a tautology; read it as -1 < Angle < 1
     # whenever PosY < 0.1. The PosX bound holds at every step.
     return (-0.2 < o["x"]) & (o["x"] < 0.2) & ((o["y"] >= 0.1) | ((-1.0 < o["angle"]) & (o["angle"] < 1.0)))
 

@@ -1,6 +1,6 @@
 """A fitted sklearn random forest as flat, padded arrays, and a pure JAX function that evaluates it.
 
-sklearn's `predict_proba` costs ~45 us per tree per call whatever the batch (GUIDE 3), too slow to
+sklearn's `predict_proba` costs ~45 us per tree per call whatever the batch (docs/decisions.md 3), too slow to
 call on every env step. After each fit the forest is exported once; the arrays are padded to a node
 and depth capacity that only grows (nodes by doubling, depth by steps of 8), so the scripts' jitted
 action selection, which takes them as an argument, recompiles only a handful of times in a run.

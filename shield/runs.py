@@ -1,5 +1,5 @@
 """Run bookkeeping shared by every training script: argument errors, the run directory,
-`config.json`, `metrics.csv` (GUIDE 6), wandb and the progress bar. Knows nothing of the algorithms."""
+`config.json`, `metrics.csv` (docs/decisions.md 6), wandb and the progress bar. Knows nothing of the algorithms."""
 
 from __future__ import annotations
 
