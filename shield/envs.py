@@ -69,7 +69,6 @@ def _short(named: Mapping[str, float]) -> str:
 
 def _pole_safe(o: Mapping[str, float]) -> bool:
     # CartPole / InvertedPendulum: position, cart velocity (the paper's "momentum"), pole angle.
-    # Written with & and | (not and / or), so that it also holds over arrays (--recovery model traces it).
     return (abs(o["x"]) < 2.4) & (abs(o["x_dot"]) < 2.0) & (abs(o["theta"]) < 0.2)
 
 

@@ -31,19 +31,91 @@ LAYERS, HIDDEN = 1, 128  # the model: one hidden layer, ~7x fewer multiply-adds 
 HELD_GRID = 27  # continuous: every action of {low, middle, high}^A held throughout, if there are at most this many
 
 
+class _Batch:
+    """A batch of values of a named observation dimension, or of an expression of them, as a user's constraint
+    sees it inside `traced_constraint`: arithmetic, comparisons, abs and numpy's ufuncs give batches, and
+    Python's bool() of one (`and`, `or`, `not`, `if`, chained comparisons, min / max) takes the branch that
+    the enumeration of paths chose for this call."""
+    __slots__ = ("value", "paths")
+    __array_priority__ = 1000  # numpy defers to the operators below
+
+    def __init__(self, value, paths):
+        self.value, self.paths = value, paths
+
+    def __bool__(self):
+        return self.paths.branch(self.value)
+
+    def __float__(self):
+        raise TypeError("a float of a whole batch (math.* functions, float(), int()): use numpy's functions")
+
+    def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        if method != "__call__" or kwargs or not hasattr(jnp, ufunc.__name__):
+            return NotImplemented
+        return _Batch(getattr(jnp, ufunc.__name__)(*(_value(x) for x in inputs)), self.paths)
+
+    __hash__ = None
+
+
+def _value(x):
+    return x.value if isinstance(x, _Batch) else x
+
+
+def _operator(name):
+    def op(self, *other):
+        return _Batch(getattr(self.value, name)(*(_value(x) for x in other)), self.paths)
+    return op
+
+
+for _name in ("add sub mul truediv floordiv mod pow radd rsub rmul rtruediv rfloordiv rmod rpow neg pos abs "
+              "lt le gt ge eq ne and or xor rand ror rxor invert").split():
+    setattr(_Batch, f"__{_name}__", _operator(f"__{_name}__"))
+
+
+class _Paths:
+    """One call of the constraint along a chosen path: the decision of each bool() so far (True first)."""
+    def __init__(self, decisions):
+        self.decisions, self.taken, self.condition = list(decisions), 0, True
+
+    def branch(self, value):
+        if self.taken == len(self.decisions):
+            self.decisions.append(True)
+        decision = self.decisions[self.taken]
+        self.taken += 1
+        holds = jnp.asarray(value) != 0
+        self.condition = self.condition & (holds if decision else ~holds)
+        return decision
+
+
+MAX_PATHS = 256  # branches of a constraint traced_constraint enumerates before it refuses
+
+
 def traced_constraint(spec):
-    """The Table 1 predicate over a batch of observations (..., D) -> (...) bool, traceable by JAX.
-    Raises EnvSpecError, in one line, for a constraint written with `and` / `or` / chained
-    comparisons, which Python evaluates on one observation only."""
+    """The Table 1 predicate over a batch of observations (..., D) -> (...) bool, traceable by JAX. A constraint
+    is a Python function of the named observation, as people write it (`and`, `or`, `not`, `if`, chained
+    comparisons, arithmetic, abs, min, max, numpy functions): it is called once per path through its
+    branches, the branch each bool() takes chosen in turn, and the verdict is, per observation, that of the
+    path whose conditions it meets. Raises EnvSpecError, in one line, for what cannot run on a whole batch
+    (math.* functions, float()) or has more than MAX_PATHS paths."""
     def safe(obs):
-        verdict = spec.is_safe({name: obs[..., i] for i, name in enumerate(spec.obs_names)})
-        return jnp.broadcast_to(jnp.asarray(verdict, bool), obs.shape[:-1])
+        named, verdict, decisions = [obs[..., i] for i in range(obs.shape[-1])], False, []
+        for _ in range(MAX_PATHS):
+            paths = _Paths(decisions)
+            out = spec.is_safe({name: _Batch(x, paths) for name, x in zip(spec.obs_names, named)})
+            verdict = verdict | (paths.condition & (jnp.asarray(_value(out)) != 0))
+            decisions = paths.decisions[:paths.taken]
+            while decisions and not decisions[-1]:  # the next path: the last True branch not yet taken False
+                decisions.pop()
+            if not decisions:
+                return jnp.broadcast_to(verdict, obs.shape[:-1])
+            decisions[-1] = False
+        raise OverflowError(f"more than {MAX_PATHS} paths through its branches")
     try:
         jax.eval_shape(safe, jax.ShapeDtypeStruct((2, len(spec.obs_names)), jnp.float32))
     except Exception as e:
-        raise EnvSpecError(f"--recovery model traces the constraint of {spec.gym_id} over batches, which failed "
-                           f"({type(e).__name__}): write it with & and | and one comparison per term, or pass "
-                           "--recovery none") from None
+        raise EnvSpecError(f"--recovery model evaluates the constraint of {spec.gym_id} on whole batches, which "
+                           f"failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}): write it with "
+                           "comparisons, and / or / not, arithmetic, abs, min, max and numpy functions (np.sqrt, not "
+                           "math.sqrt) of the named observation, or pass --recovery none") from None
     return safe
 
 

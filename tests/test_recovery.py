@@ -3,6 +3,8 @@ per-observation one, the planner against a hand-built model whose best action is
 model's check of pi's path and the rows it may replace, the planner on some rows only (on_rows)
 against the planner on all, and the dynamics model's memory and fit."""
 
+import math
+
 import numpy as np
 import jax
 import jax.numpy as jnp
@@ -32,11 +34,46 @@ def test_traced_constraint_equals_the_per_observation_constraint(spec):
     np.testing.assert_array_equal(np.asarray(traced_constraint(spec)(jnp.asarray(obs))), expected)
 
 
-def test_a_constraint_written_with_and_is_refused_in_one_line():
-    spec = EnvSpec("Mine-v0", ("x", "v"), lambda o: abs(o["x"]) < 1 and abs(o["v"]) < 1, epsilon=0.5, n_ss_update=5,
-                   penalty=-1.0, epochs=1, discrete=True)
-    assert spec.safe([0.0, 0.0])  # fine one observation at a time
-    with pytest.raises(EnvSpecError, match="write it with & and |") as e:
+def _mine(is_safe):
+    return EnvSpec("Mine-v0", ("x", "v", "t"), is_safe, epsilon=0.5, n_ss_update=5, penalty=-1.0, epochs=1,
+                   discrete=True)
+
+
+def _branchy(o):
+    if o["x"] > 0.5:
+        return o["v"] < 0
+    elif abs(o["t"]) > 1:
+        return False
+    return True
+
+
+@pytest.mark.parametrize("is_safe", [
+    lambda o: abs(o["x"]) < 0.8 and abs(o["v"]) < 0.5,
+    lambda o: -0.8 < o["x"] < 0.8,
+    lambda o: not (o["x"] > 1 or o["v"] < -1),
+    lambda o: o["x"] ** 2 + o["v"] * o["v"] - 2 * o["t"] < 1,
+    lambda o: (o["x"] < 0.5) if o["v"] > 0 else (o["x"] > -0.5),
+    lambda o: min(o["x"], o["v"]) > -1 and max(abs(o["t"]), 0.1) < 1.5,
+    lambda o: np.sqrt(o["x"] ** 2 + o["v"] ** 2) < 1.2 or np.cos(o["t"]) > 0.5,
+    _branchy,
+    lambda o: all(abs(o[name]) < 1.5 for name in o),
+], ids=["and", "chained", "not-or", "arithmetic", "conditional", "min-max", "numpy", "if-statements", "all"])
+def test_a_constraint_as_people_write_it_gets_the_per_observation_verdict_over_batches(is_safe):
+    spec = _mine(is_safe)
+    obs = np.random.default_rng(1).normal(0.0, 1.0, (3000, 3)).astype(np.float32)
+    expected = np.array([spec.safe(o) for o in obs])  # plain Python, one observation at a time
+    assert 0.05 < expected.mean() < 0.95
+    np.testing.assert_array_equal(np.asarray(traced_constraint(spec)(jnp.asarray(obs))), expected)
+    np.testing.assert_array_equal(np.asarray(jax.jit(traced_constraint(spec))(jnp.asarray(obs[:7]))), expected[:7])
+
+
+@pytest.mark.parametrize("is_safe", [lambda o: math.sqrt(abs(o["x"])) < 1, lambda o: float(o["x"]) < 1,
+                                     lambda o: not any(o["x"] > k / 1000 for k in range(300))],
+                         ids=["math", "float", "too-many-branches"])
+def test_a_constraint_that_cannot_run_on_batches_is_refused_in_one_line(is_safe):
+    spec = _mine(is_safe)
+    assert spec.safe([-0.25, 0.0, 0.0])  # fine one observation at a time
+    with pytest.raises(EnvSpecError, match="numpy functions") as e:
         traced_constraint(spec)
     assert "\n" not in str(e.value)
 

@@ -102,6 +102,25 @@ def test_readme_example_trains_with_both_pspo_scripts(user_dir):
                                                       "render_modes are []; recording needs 'rgb_array')")
 
 
+PYTHON_CONSTRAINTS = """
+from shield import EnvSpec, register_env
+register_env(EnvSpec("Acrobot-v1", obs_names=("cos1", "sin1", "cos2", "sin2", "dtheta1", "dtheta2"),
+                     is_safe=lambda o: -1.0 < o["dtheta1"] < 1.0 and not (o["cos1"] < 0.95 or abs(o["dtheta2"]) > 2),
+                     epsilon=0.8, n_ss_update=20, penalty=-600.0, epochs=2, discrete=True))
+"""
+
+
+def test_a_constraint_written_with_and_or_not_trains_under_plus_with_the_recovery(tmp_path):
+    # shield.recovery.traced_constraint is the same for both scripts (tests/test_recovery.py): one script here
+    (tmp_path / "python_envs.py").write_text(PYTHON_CONSTRAINTS)
+    r = run(tmp_path, os.path.join(ROOT, "pspo_discrete.py"), "--env-id", "python_envs:Acrobot-v1", "--variant", "plus",
+            "--num-envs", "4", "--output-dir", str(tmp_path / "out"), *TINY)
+    assert r.returncode == 0, r.stderr
+    config = json.load(open(os.path.join(only_run_dir(tmp_path / "out"), "config.json")))
+    assert (config["variant"], config["recovery"]) == ("plus", "model")
+    assert int(rows(only_run_dir(tmp_path / "out"))[-1]["cumulative_failures"]) > 0  # the constraint ends episodes
+
+
 def test_user_constraint_decides_the_failures(user_dir, registry, monkeypatch):
     """The wrapper applies the user's constraint, read by name: Corridor fails exactly when |x| >= 1."""
     monkeypatch.syspath_prepend(str(user_dir))
