@@ -30,7 +30,7 @@ from flax.training.train_state import TrainState
 from shield import (AdaptiveShield, EnvSpecError, all_action_rows, evaluate_episodes, failures_after, forest_predict,
                     load_initial_shield, make_vector_env, resolve_env, step_outcome)
 from shield.recovery import DynamicsModel, recover, recovery_refusal
-from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, DESCRIBED, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
+from shield.runs import (AUX_COLUMNS, BASE_COLUMNS, described, PPO_COLUMNS, SHIELD_COLUMNS, ArgumentError,
                          NonFiniteError, Run, TimedJit, check_finite, check_output_dir, cli_main, load_agent, load_run, progress,
                          require, to_host)
 
@@ -55,18 +55,18 @@ class Args:
     """environment: the paper's ids (CartPole-v0, LunarLander-v2) or their gymnasium 1.x successors"""
     seed: int = 1
     """seed of the networks, the envs and the shield"""
-    epochs: Annotated[Optional[int], DESCRIBED] = None
+    epochs: Annotated[Optional[int], described("INT")] = None
     """training epochs (default: the Table 2 budget, CartPole 100, LunarLander 200)"""
     steps_per_epoch: int = 4000
     """env steps per epoch over all envs: the size of the exploration buffer EB"""
     num_envs: int = 16
     """parallel envs (SyncVectorEnv); must divide --steps-per-epoch. One jitted call per step serves them
     all, so more envs amortise its dispatch cost (16: 250 steps per env and epoch)"""
-    epsilon: Annotated[Optional[float], DESCRIBED] = None
-    """shield threshold: an action is allowed iff P(unsafe) <= epsilon (default: Table 1)"""
-    penalty: Annotated[Optional[float], DESCRIBED] = None
+    epsilon: Annotated[Optional[float], described("FLOAT")] = None
+    """shield threshold: an action is allowed iff P(unsafe) <= epsilon (default: paper Table 1's, plus 0.6)"""
+    penalty: Annotated[Optional[float], described("FLOAT")] = None
     """reward that replaces the env's on a violation, and the return of unsafe-buffer samples (default: Table 1)"""
-    n_ss_update: Annotated[Optional[int], DESCRIBED] = None
+    n_ss_update: Annotated[Optional[int], described("INT")] = None
     """refit the shield every this many finished episodes (default: Table 1)"""
     n_max_samp: int = 10
     """candidate actions drawn per step; the first the shield allows is executed (L6-15)"""
@@ -79,28 +79,28 @@ class Args:
     (README). Options given explicitly override the variant's values"""
 
     # beyond the paper: each option defaults to its variant's value (paper: the first choice listed)
-    substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty", "both"]], DESCRIBED] = None
+    substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty", "both"]], described("{paper,drop,penalty,both}")] = None
     """PPO on a step where the first candidate was blocked and a later one executed: 'paper' trains on it as a
     sample of pi; 'drop' leaves it out of the policy loss (the critic keeps it); 'penalty' trains the blocked
     first candidate instead, as a one-step terminal with return PENALTY (Recovery RL); 'both' trains the two:
     the proposal on the penalty and the executed action on the executed path's advantage (GAE 'continue'),
     what to do besides what not to. Default: the variant's (paper: paper, plus: both)"""
-    label_horizon: Annotated[Optional[int], DESCRIBED] = None
+    label_horizon: Annotated[Optional[int], described("INT")] = None
     """the shield labels the H executed steps that end in a failure unsafe (1: the paper's one-step label).
-    Default: the variant's"""
-    discrete_shield: Annotated[Optional[Literal["relabel", "binary"]], DESCRIBED] = None
+    Default: the variant's (paper: 1, plus: 10)"""
+    discrete_shield: Annotated[Optional[Literal["relabel", "binary"]], described("{relabel,binary}")] = None
     """'relabel': the paper's trick (features = observation, label i+1 = action i unsafe); 'binary': features
     [observation, one-hot action], one unsafe label, so a state's unsafe mass is not split over its actions.
-    Default: the variant's"""
-    distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], DESCRIBED] = None
+    Default: the variant's (paper: relabel, plus: binary)"""
+    distill_ub_weight: Annotated[Optional[Literal["once", "multiplicity"]], described("{once,multiplicity}")] = None
     """AuxUpdate weight of a state in UB: 'once', or 'multiplicity' (its number of UB rows, as the paper's
-    EB + UB concatenation counts it: n_max_samp at a fallback, one more if it failed). Default: the variant's"""
-    recovery: Annotated[Optional[Literal["none", "model"]], DESCRIBED] = None
+    EB + UB concatenation counts it: n_max_samp at a fallback, one more if failed). Default: paper once, plus multiplicity"""
+    recovery: Annotated[Optional[Literal["none", "model"]], described("{none,model}")] = None
     """'none': the shield alone (the paper). 'model': model predictive shielding on top: a dynamics model of
     this run's transitions checks the action about to run followed by pi's greedy actions, and where that
     path is predicted to break the constraint, the first action of a sequence predicted to stay safe
     longer runs instead (shield/recovery.py). Default: the variant's (paper: none, plus: model)"""
-    substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
+    substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], described("{continue,terminal}")] = None
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
     failure pi was saved from, as PPO's failures do. Default: the variant's (paper: continue, plus: terminal)"""
@@ -120,7 +120,7 @@ class Args:
     """minibatches per pass (policy, aux and distillation phases)"""
     clip_coef: float = 0.2
     """PPO clipping range"""
-    ent_coef: Annotated[Optional[float], DESCRIBED] = None
+    ent_coef: Annotated[Optional[float], described("FLOAT")] = None
     """entropy bonus beta_s (policy and aux phases). Default: the variant's (paper: 0.01; plus: 0.004, because
     its substitution penalties, each pushing a likely proposal down, hold pi's entropy up: README)"""
     max_grad_norm: float = 0.5
@@ -141,7 +141,7 @@ class Args:
     # Shield
     shield_trees: int = 50
     """trees in the random forest"""
-    shield_max_depth: Annotated[Optional[int], DESCRIBED] = None
+    shield_max_depth: Annotated[Optional[int], described("INT")] = None
     """maximum tree depth (default: unlimited, as sklearn)"""
     shield_memory: int = 5_000
     """safe samples kept in the shield's reservoir (every unsafe sample is kept); a refit's cost grows with it"""
@@ -151,7 +151,7 @@ class Args:
     without the GIL); each fit takes effect at the next refit or at the end of its epoch, steps fixed in
     advance, so runs stay reproducible (the run's first fit, with no forest in force yet, at once); "paper"
     puts each fit in force at once (Algorithm 1 L27)"""
-    shield_init: Annotated[Optional[str], DESCRIBED] = None
+    shield_init: Annotated[Optional[str], described("PATH")] = None
     """beyond the paper, prior knowledge (not for the Table 2 comparison): an earlier run's directory or shield.pkl
     of the same env and shield kind; its memory starts this run's shield, fitted before the first step, so that
     the shield blocks from the start"""
@@ -169,16 +169,16 @@ class Args:
     """log to wandb (respects WANDB_MODE, e.g. offline)"""
     wandb_project_name: str = "pspo-jax"
     """wandb project"""
-    wandb_entity: Annotated[Optional[str], DESCRIBED] = None
+    wandb_entity: Annotated[Optional[str], described("ENTITY")] = None
     """wandb entity (team)"""
     quiet: bool = False
     """no progress bar"""
     checkpoint_every: int = 10
     """save a checkpoint every this many epochs (always at the end and on Ctrl-C / SIGTERM); 0: only then"""
-    resume: Annotated[Optional[str], DESCRIBED] = None
+    resume: Annotated[Optional[str], described("RUN_DIR")] = None
     """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend
     it, --quiet silence it; other flags are refused)"""
-    evaluate: Annotated[Optional[str], DESCRIBED] = None
+    evaluate: Annotated[Optional[str], described("RUN_DIR")] = None
     """evaluate the finished run in this directory instead of training: its saved actor, greedy, for
     --eval-episodes episodes; prints mean return, failure rate and episode length (other flags are refused)"""
     eval_shield: bool = False

@@ -33,7 +33,7 @@ from flax import serialization
 from flax.training.train_state import TrainState
 
 from shield import EnvSpecError, evaluate_episodes, make_vector_env, resolve_env, step_outcome
-from shield.runs import (BASE_COLUMNS, DESCRIBED, ArgumentError, NonFiniteError, Run, TimedJit, check_finite,
+from shield.runs import (BASE_COLUMNS, described, ArgumentError, NonFiniteError, Run, TimedJit, check_finite,
                          check_output_dir, cli_main, load_agent, load_run, progress, require, to_host)
 
 
@@ -43,13 +43,13 @@ class Args:
     """environment: the paper's ids (CartPole-v0, LunarLander-v2) or their gymnasium 1.x successors"""
     seed: int = 1
     """seed of the networks and the envs"""
-    epochs: Annotated[Optional[int], DESCRIBED] = None
+    epochs: Annotated[Optional[int], described("INT")] = None
     """training epochs (default: the Table 2 budget, CartPole 100, LunarLander 200)"""
     steps_per_epoch: int = 4000
     """env steps per epoch over all envs: the batch of the one policy-gradient step"""
     num_envs: int = 8
     """parallel envs (SyncVectorEnv); must divide --steps-per-epoch"""
-    penalty: Annotated[Optional[float], DESCRIBED] = None
+    penalty: Annotated[Optional[float], described("FLOAT")] = None
     """reward that replaces the env's on a violation (default: Table 1)"""
     gamma: float = 0.99
     """discount factor"""
@@ -77,16 +77,16 @@ class Args:
     """log to wandb (respects WANDB_MODE, e.g. offline)"""
     wandb_project_name: str = "pspo-jax"
     """wandb project"""
-    wandb_entity: Annotated[Optional[str], DESCRIBED] = None
+    wandb_entity: Annotated[Optional[str], described("ENTITY")] = None
     """wandb entity (team)"""
     quiet: bool = False
     """no progress bar"""
     checkpoint_every: int = 10
     """save a checkpoint every this many epochs (always at the end and on Ctrl-C / SIGTERM); 0: only then"""
-    resume: Annotated[Optional[str], DESCRIBED] = None
+    resume: Annotated[Optional[str], described("RUN_DIR")] = None
     """continue the run in this directory from its checkpoint, with its saved arguments (--epochs may extend
     it, --quiet silence it; other flags are refused)"""
-    evaluate: Annotated[Optional[str], DESCRIBED] = None
+    evaluate: Annotated[Optional[str], described("RUN_DIR")] = None
     """evaluate the finished run in this directory instead of training: its saved actor, greedy, for
     --eval-episodes episodes; prints mean return, failure rate and episode length (other flags are refused)"""
     capture_video: bool = False

@@ -37,9 +37,10 @@ class ArgumentError(ValueError):
     """Bad input, said in one line: the scripts print it and exit 2; `load()` raises it."""
 
 
-# For an Args field whose None default its docstring explains ("default: Table 1"): tyro would add
-# "(default: None)" after it in --help. Use as `epochs: Annotated[Optional[int], DESCRIBED] = None`.
-DESCRIBED = tyro.conf.arg(help_behavior_hint="")
+def described(metavar: str):
+    """For an Args field whose None default its docstring explains ("default: Table 1"), where tyro would add
+    "(default: None)" after it in --help and read `{None}|INT`: `epochs: Annotated[Optional[int], described("INT")]`."""
+    return tyro.conf.arg(help_behavior_hint="", metavar=metavar)
 
 
 def fail(message: str, code: int = 2):

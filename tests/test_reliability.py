@@ -269,6 +269,20 @@ def test_help_says_what_a_none_default_means_once(script, capsys):
     text = capsys.readouterr().out
     assert "--epochs" in text and "Table 2 budget" in text
     assert "(default: None)" not in text and "(default: 4000)" in text
+    assert "{None" not in text and "None}" not in text  # metavars read as numbers or words
+    variants = getattr(load_script(script), "VARIANTS", None)
+    if variants:  # every option a variant sets names both variants' values in its help
+        flags, flag = {}, None
+        for line in text.splitlines():  # each flag's block of the help, its lines joined
+            cells = line.strip("│ ").split()
+            if cells and cells[0].startswith("--"):
+                flag = cells[0][2:].replace("-", "_")
+            if flag is not None:
+                flags[flag] = flags.get(flag, "") + " " + " ".join(cells)
+        for name in variants["plus"]:
+            said = flags[name]
+            assert str(variants["plus"][name]) in said, (name, said)
+            assert ("Table 1" if variants["paper"][name] is None else str(variants["paper"][name])) in said, (name, said)
 
 
 def test_write_probe_tries_for_real_and_leaves_nothing(tmp_path):
