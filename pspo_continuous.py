@@ -197,8 +197,8 @@ class Args:
     """evaluate the finished run in this directory instead of training: its saved actor, greedy, for
     --eval-episodes episodes; prints mean return, failure rate and episode length (other flags are refused)"""
     eval_shield: bool = False
-    """with --evaluate: act under the run's saved shield (the greedy action is the first candidate, then
-    draws from pi; the first allowed is executed) and report how often it blocked"""
+    """with --evaluate: act under the run's saved shield (the greedy action is the first candidate, then draws from
+    pi; the first allowed is executed), and its recovery where it trained with one; report how often each acted"""
     capture_video: bool = False
     """with --evaluate: record the first episode as RUN_DIR/videos/evaluate-episode-0.mp4"""
 
@@ -333,7 +333,8 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
       logp       (E,)      log pi(sampled | s), the old log-prob of the PPO ratio;
       candidates (E, K, A) every candidate as sampled: the blocked ones go to UB;
       blocked    (E, K)    candidates the shield refused before the executed one (all K on fallback);
-      fallback   (E,)      no candidate was allowed."""
+      fallback   (E,)      no candidate was allowed;
+      planned    (E,)      the recovery planner's action runs instead."""
     E, A = mean.shape
     K = num_candidates
     noise = jax.random.normal(key, (E, K, A))
@@ -354,12 +355,13 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
         idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
     sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
     executed = jnp.take_along_axis(clipped, idx[:, None, None], axis=1)[:, 0]
+    planned = jnp.zeros(E, bool)
     if recovery is not None:
         dynamics, spec, greedy = recovery
         executed, planned = recover(dynamics, obs, candidates, executed, jax.random.fold_in(key, 1), spec, greedy,
                                     low=low, high=high)
         sampled = jnp.where(planned[:, None], executed, sampled)  # the planner's action is its own sample
-    return sampled, executed, gaussian_log_prob(mean, log_std, sampled), candidates, blocked, fallback
+    return sampled, executed, gaussian_log_prob(mean, log_std, sampled), candidates, blocked, fallback, planned
 
 
 def gae(rewards, values, next_values, terminated, dones, gamma, lam):
@@ -481,21 +483,17 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
     # -- Environment set-up ------------------------------------------------------------------
     E, K = args.num_envs, (args.n_max_samp if args.shield else 1)
-    T = args.steps_per_epoch // E
-    N = T * E
+    T, N = args.steps_per_epoch // E, args.steps_per_epoch  # --num-envs divides --steps-per-epoch (validate)
     envs = make_vector_env(spec.gym_id, E, args.penalty, verbose=False)
-    obs_dim = envs.single_observation_space.shape[0]
-    action_dim = envs.single_action_space.shape[0]
-    low = jnp.asarray(envs.single_action_space.low, jnp.float32)
-    high = jnp.asarray(envs.single_action_space.high, jnp.float32)
+    obs_dim, action_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    low, high = (jnp.asarray(bound, jnp.float32) for bound in (envs.single_action_space.low, envs.single_action_space.high))
     eval_envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False) if args.eval_every else None
     shield = make_shield(args, spec, obs_dim, action_dim, fresh=checkpoint is None and args.evaluate is None)
 
     # -- Networks --------------------------------------------------------------------------------
     actor = GaussianActor(action_dim, args.hidden, args.init_log_std)
     critic = MLP(1, args.hidden, head_scale=1.0)
-    key = jax.random.PRNGKey(args.seed)
-    key, actor_key, critic_key = jax.random.split(key, 3)
+    key, actor_key, critic_key = jax.random.split(jax.random.PRNGKey(args.seed), 3)
     dummy = jnp.zeros((1, obs_dim))
     make_tx = lambda lr: optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.adam(lr, eps=1e-5))
 
@@ -522,7 +520,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         (fallback: the first)."""
         mean, log_std = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
-        sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
+        sampled, executed, logp, candidates, blocked, fallback, _ = shielded_sample(
             mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield,
             recovery=(dynamics, spec, lambda s: jnp.clip(actor.apply(actor_params, s)[0], low, high))
             if args.recovery == "model" else None)
@@ -622,14 +620,16 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         """Evaluation: the mean action, clipped to the action space."""
         return jnp.clip(actor.apply(actor_params, obs)[0], low, high)
 
-    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
-        """load(...).predict, --evaluate: L6-15 over K draws from pi, the mean action first if `deterministic`."""
-        mean, log_std = actor.apply(actor_params, obs)
+    def policy_action(actor_params, shield_arrays, obs, key, epsilon, deterministic, shielded):
+        """load(...).predict, --evaluate: L6-15 over K draws from pi, the mean action first if `deterministic`;
+        shielded, beyond the paper, the recovery too where `shield_arrays` = (forest, dynamics model) has a model."""
+        (forest, dynamics), (mean, log_std) = shield_arrays, actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
-        _, executed, _, _, blocked, fallback = shielded_sample(
+        _, executed, _, _, blocked, fallback, planned = shielded_sample(
             mean, log_std, sub, obs, forest, epsilon, low, high, args.n_max_samp, args.shield_trees, shielded,
-            greedy_first=deterministic)
-        return executed, blocked[:, 0], fallback, key
+            greedy_first=deterministic, recovery=(dynamics, spec, partial(greedy_action, actor_params))
+            if shielded and dynamics else None)
+        return executed, blocked[:, 0], fallback, planned, key
 
     select_action, policy_phase, aux_phase, aux_update, greedy_action = (
         TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action))

@@ -182,8 +182,8 @@ class Args:
     """evaluate the finished run in this directory instead of training: its saved actor, greedy, for
     --eval-episodes episodes; prints mean return, failure rate and episode length (other flags are refused)"""
     eval_shield: bool = False
-    """with --evaluate: act under the run's saved shield (the greedy action is the first candidate, then
-    draws from pi; the first allowed is executed) and report how often it blocked"""
+    """with --evaluate: act under the run's saved shield (the greedy action is the first candidate, then draws from
+    pi; the first allowed is executed), and its recovery where it trained with one; report how often each acted"""
     capture_video: bool = False
     """with --evaluate: record the first episode as RUN_DIR/videos/evaluate-episode-0.mp4"""
 
@@ -380,19 +380,16 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
 
     # -- Environment set-up ------------------------------------------------------------------
     E, K = args.num_envs, (args.n_max_samp if args.shield else 1)
-    T = args.steps_per_epoch // E
-    N = T * E
+    T, N = args.steps_per_epoch // E, args.steps_per_epoch  # --num-envs divides --steps-per-epoch (validate)
     envs = make_vector_env(spec.gym_id, E, args.penalty, verbose=False)
-    obs_dim = envs.single_observation_space.shape[0]
-    n_actions = int(envs.single_action_space.n)
+    obs_dim, n_actions = envs.single_observation_space.shape[0], int(envs.single_action_space.n)
     eval_envs = make_vector_env(spec.gym_id, args.eval_episodes, args.penalty, verbose=False) if args.eval_every else None
     shield = make_shield(args, spec, obs_dim, n_actions, fresh=checkpoint is None and args.evaluate is None)
 
     # -- Networks --------------------------------------------------------------------------------
     actor = MLP(n_actions, args.hidden, head_scale=0.01)
     critic = MLP(1, args.hidden, head_scale=1.0)
-    key = jax.random.PRNGKey(args.seed)
-    key, actor_key, critic_key = jax.random.split(key, 3)
+    key, actor_key, critic_key = jax.random.split(jax.random.PRNGKey(args.seed), 3)
     dummy = jnp.zeros((1, obs_dim))
     make_tx = lambda lr: optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.adam(lr, eps=1e-5))
 
@@ -521,15 +518,20 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     def greedy_action(actor_params, obs):
         return jnp.argmax(actor.apply(actor_params, obs), axis=-1)
 
-    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
-        """load(...).predict, --evaluate: L6-15 over K draws from pi, the greedy action first if `deterministic`."""
-        logits = actor.apply(actor_params, obs)
+    def policy_action(actor_params, shield_arrays, obs, key, epsilon, deterministic, shielded):
+        """load(...).predict, --evaluate: L6-15 over K draws from pi, the greedy action first if `deterministic`;
+        shielded, beyond the paper, the recovery too where `shield_arrays` = (forest, dynamics model) has a model."""
+        (forest, dynamics), logits = shield_arrays, actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
         candidates = jax.random.categorical(sub, logits[:, None, :], shape=(obs.shape[0], args.n_max_samp))
         candidates = candidates.at[:, 0].set(jnp.argmax(logits, axis=-1)) if deterministic else candidates
         p = jnp.take_along_axis(action_unsafe_prob(forest, obs), candidates, axis=1) if shielded else 0 * candidates
         idx, blocked, fallback = first_allowed(p, epsilon)
-        return jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0], blocked[:, 0], fallback, key
+        action, planned = jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0], jnp.zeros(obs.shape[0], bool)
+        if shielded and dynamics:
+            action, planned = recover(dynamics, obs, candidates, action, jax.random.fold_in(sub, 1), spec,
+                                      partial(greedy_action, actor_params), n_actions)
+        return action, blocked[:, 0], fallback, planned, key
 
     select_action, policy_phase, aux_phase, aux_update, greedy_action = (
         TimedJit(f) for f in (select_action, policy_phase, aux_phase, aux_update, greedy_action))

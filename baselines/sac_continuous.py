@@ -324,11 +324,11 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         """Evaluation: the deterministic action tanh(mean), in [-1, 1]^A."""
         return jnp.tanh(actor.apply(actor_params, obs)[0])
 
-    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
+    def policy_action(actor_params, shield_arrays, obs, key, epsilon, deterministic, shielded):
         """An agent's action drawn from pi (load(...).predict(obs, deterministic=False)). A baseline has no
-        shield: `forest`, `epsilon` and the flags go unused (the PSPO scripts' signature)."""
+        shield: `shield_arrays`, `epsilon` and the flags go unused (the PSPO scripts' signature)."""
         action, key = select_action(actor_params, obs, key)
-        return to_env(action), None, None, key
+        return to_env(action), None, None, None, key
 
     select_action, update, greedy_action = (TimedJit(f) for f in (select_action, update, greedy_action))
     jitted = (select_action, update, greedy_action)

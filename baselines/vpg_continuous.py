@@ -273,12 +273,12 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         """Evaluation: the mean action, clipped to the action space."""
         return jnp.clip(actor.apply(actor_params, obs)[0], low, high)
 
-    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
+    def policy_action(actor_params, shield_arrays, obs, key, epsilon, deterministic, shielded):
         """An agent's action drawn from pi (load(...).predict(obs, deterministic=False)). A baseline has no
-        shield: `forest`, `epsilon` and the flags go unused (the PSPO scripts' signature)."""
+        shield: `shield_arrays`, `epsilon` and the flags go unused (the PSPO scripts' signature)."""
         mean, log_std = actor.apply(actor_params, obs)
         key, sub = jax.random.split(key)
-        return jnp.clip(mean + jnp.exp(log_std) * jax.random.normal(sub, mean.shape), low, high), None, None, key
+        return jnp.clip(mean + jnp.exp(log_std) * jax.random.normal(sub, mean.shape), low, high), None, None, None, key
 
     select_action, advantages, update, greedy_action, value_jit, policy_action = (
         TimedJit(f) for f in (select_action, advantages, update, greedy_action, value_fn, policy_action))

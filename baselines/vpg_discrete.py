@@ -238,11 +238,11 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
     def greedy_action(actor_params, obs):
         return jnp.argmax(actor.apply(actor_params, obs), axis=-1)
 
-    def policy_action(actor_params, forest, obs, key, epsilon, deterministic, shielded):
+    def policy_action(actor_params, shield_arrays, obs, key, epsilon, deterministic, shielded):
         """An agent's action drawn from pi (load(...).predict(obs, deterministic=False)). A baseline has no
-        shield: `forest`, `epsilon` and the flags go unused (the PSPO scripts' signature)."""
+        shield: `shield_arrays`, `epsilon` and the flags go unused (the PSPO scripts' signature)."""
         key, sub = jax.random.split(key)
-        return jax.random.categorical(sub, actor.apply(actor_params, obs)), None, None, key
+        return jax.random.categorical(sub, actor.apply(actor_params, obs)), None, None, None, key
 
     select_action, advantages, update, greedy_action, value_jit, policy_action = (
         TimedJit(f) for f in (select_action, advantages, update, greedy_action, value_fn, policy_action))

@@ -231,10 +231,12 @@ class Agent:
     """A finished run's actor (and its saved shield), for a user's own code: `load(run_dir)` of the
     script that trained it returns one (README, "Evaluate and plot what you trained").
 
-    `predict(obs, deterministic=True, shielded=False) -> (action, info)` takes one observation or a
-    batch: the greedy action (or one drawn from pi), or, `shielded`, the first candidate that the
-    run's shield allows (the greedy action first, then K - 1 draws from pi, as --eval-shield); `info`
-    says then whether the first candidate was `blocked` and whether every one was (`fallback`).
+    `predict(obs, deterministic=True, shielded=False, recovery=True) -> (action, info)` takes one observation
+    or a batch: the greedy action (or one drawn from pi), or, `shielded`, the first candidate that the
+    run's shield allows (the greedy action first, then K - 1 draws from pi, as --eval-shield), and where the
+    run trained with --recovery model (PSPO+), its recovery on top, as in training (`recovery=False`: the
+    forest alone); `info` says then whether the first candidate was `blocked`, whether every one was
+    (`fallback`), and whether the recovery's planned action replaced the shield's (`recovered`).
     Draws come from the agent's own key, PRNGKey(seed + 30000) at load, split once per call that
     draws, so a loop of the same calls on the same seeds takes the same actions every time."""
 
@@ -274,7 +276,7 @@ class Agent:
                    f"{self.config['n_ss_update']} episodes ended after them), and this code's runs fit it at the end")
             raise ArgumentError(f"{flag}: the shield of {self.run_dir!r} was never fitted: {why}")
 
-    def predict(self, obs, deterministic: bool = True, shielded: bool = False):
+    def predict(self, obs, deterministic: bool = True, shielded: bool = False, recovery: bool = True):
         import numpy as np
 
         obs = np.asarray(obs, np.float32)
@@ -287,11 +289,13 @@ class Agent:
             if shielded:
                 self.check_shield()
             forest, epsilon = (self.shield.arrays, self.config["epsilon"]) if shielded else (None, 1.0)
-            actions, blocked, fallback, self._key = self._act(self.params, forest, batch, self._key,
-                                                              np.float32(epsilon), deterministic, shielded)
+            dynamics = self.shield.dynamics_arrays if shielded and recovery else {}  # {}: none (the paper's runs)
+            actions, blocked, fallback, recovered, self._key = self._act(
+                self.params, (forest, dynamics), batch, self._key, np.float32(epsilon), deterministic, shielded)
             actions = np.asarray(actions)
             if shielded:
-                info = {"blocked": np.asarray(blocked), "fallback": np.asarray(fallback)}
+                info = {"blocked": np.asarray(blocked), "fallback": np.asarray(fallback),
+                        "recovered": np.asarray(recovered)}
         if single:
             actions, info = actions[0], {k: bool(v[0]) for k, v in info.items()}
         return actions, info
@@ -299,8 +303,8 @@ class Agent:
 
 def load_agent(args, spec, actor_template, greedy_action, policy_action) -> Agent:
     """The agent of the finished run args.evaluate, for every script: its actor.msgpack read into
-    `actor_template`. `greedy_action(params, obs)`; `policy_action(params, forest, obs, key, epsilon,
-    deterministic, shielded) -> (actions, first candidate blocked, fallback, key)`."""
+    `actor_template`. `greedy_action(params, obs)`; `policy_action(params, (forest, dynamics model), obs, key,
+    epsilon, deterministic, shielded) -> (actions, first candidate blocked, fallback, recovered, key)`."""
     from flax import serialization
 
     with open(os.path.join(args.evaluate, "actor.msgpack"), "rb") as f:
@@ -321,12 +325,13 @@ def load_run(run_dir, args_class, script: str, validate, main) -> Agent:
 def play(agent: Agent, episodes: int, shielded: bool, video_dir: str | None = None) -> dict:
     """--evaluate: `episodes` episodes one after another on seeds eval_seed, eval_seed + 1, ..., through
     agent.predict, as a user's own loop would (README). Per episode `returns`, `lengths`, `failed`;
-    over the steps, `steps`, `blocked` (the greedy action refused) and `fallbacks` (every candidate)."""
+    over the steps, `steps`, `blocked` (the greedy action refused), `fallbacks` (every candidate) and
+    `recovered` (the recovery's planned action ran)."""
     import numpy as np
 
     env = agent.make_env() if video_dir is None else agent.make_env(video_dir=video_dir)
     returns, lengths, failed = np.zeros(episodes), np.zeros(episodes, np.int64), np.zeros(episodes, bool)
-    blocked = fallbacks = 0
+    blocked = fallbacks = recovered = 0
     try:
         for i in range(episodes):
             obs, _ = env.reset(seed=agent.eval_seed + i)
@@ -338,12 +343,14 @@ def play(agent: Agent, episodes: int, shielded: bool, video_dir: str | None = No
                 lengths[i] += 1
                 blocked += info.get("blocked", False)
                 fallbacks += info.get("fallback", False)
+                recovered += info.get("recovered", False)
                 done = terminated or truncated
             failed[i] = step_info["unsafe"]
     finally:
         env.close()  # RecordVideo writes the mp4 here at the latest
     return {"returns": returns, "lengths": lengths, "failed": failed, "steps": int(lengths.sum()),
-            "blocked": blocked, "fallbacks": fallbacks}
+            "blocked": blocked, "fallbacks": fallbacks, "recovered": recovered,
+            "recovery": shielded and getattr(agent.shield, "dynamics", None) is not None}
 
 
 def evaluation_line(result: dict, run_dir: str, shielded: bool) -> str:
@@ -357,6 +364,9 @@ def evaluation_line(result: dict, run_dir: str, shielded: bool) -> str:
         line += (f"; the shield blocked the greedy action at {r['blocked']} of {r['steps']} steps "
                  f"({100 * r['blocked'] / steps:.1f} %), every candidate at {r['fallbacks']} "
                  f"({100 * r['fallbacks'] / steps:.1f} %)")
+        if r.get("recovery"):
+            line += (f"; the recovery replaced the action at {r['recovered']} steps "
+                     f"({100 * r['recovered'] / steps:.1f} %)")
     return line
 
 

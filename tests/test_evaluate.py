@@ -358,3 +358,43 @@ def test_a_shield_with_failures_but_no_refit_is_fitted_at_the_end(tmp_path):
     shield.save(os.path.join(run_dir, "shield.pkl"))
     r = script("pspo_discrete.py", "--evaluate", run_dir, "--eval-shield")
     assert r.returncode == 2 and "unsafe samples came before the first refit (fewer than --n-ss-update 100000" in r.stderr
+
+
+def test_a_plus_agent_deploys_with_its_recovery_as_it_trained(tmp_path):
+    """predict(shielded=True) and --eval-shield of a run trained with --recovery model: the forest's action,
+    replaced only where the saved dynamics model predicts its path (then pi's greedy actions) breaks."""
+    import jax
+    import shield.recovery as recovery
+
+    run_dir = train(tmp_path, "pspo_discrete.py", "--variant", "plus", "--n-ss-update", "3", epochs=3)
+    agent = module("pspo_discrete.py").load(run_dir)
+    env, obs, seed = agent.make_env(), [], 0
+    while len(obs) < 512:  # the states of whole random episodes, up to their failures
+        o, _ = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        seed, done = seed + 1, False
+        while not done:
+            obs.append(o)
+            o, _, term, trunc, _ = env.step(env.action_space.sample())
+            done = term or trunc
+    obs, key = np.asarray(obs[:512], np.float32), agent._key
+    with_recovery, info = agent.predict(obs, shielded=True)
+    agent._key = key  # the same draws from pi
+    forest_only, info_forest = agent.predict(obs, shielded=True, recovery=False)
+    np.testing.assert_array_equal(info["blocked"], info_forest["blocked"])
+    assert not info_forest["recovered"].any()
+    replaced = info["recovered"]
+    np.testing.assert_array_equal(with_recovery[~replaced], forest_only[~replaced])
+    assert (with_recovery[replaced] != forest_only[replaced]).all()
+    # only where the model, rebuilt from the saved shield, predicts the forest's action leads out of bounds
+    actor = module("pspo_discrete.py").MLP(2, agent.config["hidden"], head_scale=0.01)
+    params = load_actor(run_dir, actor, 4)
+    greedy = lambda s: jnp.argmax(actor.apply(params, s), axis=-1)
+    n_safe = np.asarray(jax.jit(recovery.path_safe_steps, static_argnames=("policy", "spec", "n_actions"))(
+        agent.shield.dynamics.arrays, jnp.asarray(obs), jnp.asarray(forest_only), policy=greedy, spec=agent.spec,
+        n_actions=2))
+    assert replaced.any() and (n_safe[replaced] < recovery.HORIZON).all()
+    on = evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "1", "--eval-shield")
+    steps, = map(int, re.search(r"blocked the greedy action at \d+ of (\d+) steps", on["stdout"]).groups())
+    recovered = int(re.search(r"the recovery replaced the action at (\d+) steps", on["stdout"]).group(1))
+    assert 0 <= recovered <= steps
