@@ -106,6 +106,9 @@ class Args:
     this run's transitions checks the action about to run followed by pi's greedy actions, and where that
     path is predicted to break the constraint, the first action of a sequence predicted to stay safe
     longer runs instead (shield/recovery.py). Default: the variant's (paper: none, plus: model)"""
+    recovery_risk: Optional[float] = None
+    """--recovery model: the model checks only the envs whose executed action the shield gives P(unsafe) above
+    this (a cheap trigger). Default: every env at every step"""
     substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
@@ -246,6 +249,7 @@ def validate(args: Args):
     require(args.substitute_gae == "continue" or args.substitute_update != "paper",
             "--substitute-gae terminal (plus' default) ends pi's episode in the proposal's failure: with --substitute-update "
             "penalty, both or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
+    require(args.recovery_risk is None or 0.0 <= args.recovery_risk < 1.0, "--recovery-risk must be in [0, 1)")
     refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
     if args.evaluate is None:
@@ -349,15 +353,18 @@ def shielded_sample(mean, log_std, key, obs, forest, epsilon, low, high, num_can
         rest = lambda rows: forest_predict(forest, features[rows, 1:].reshape(-1, features.shape[-1]), n_trees)[
             :, 0].reshape(rows.shape[0], K - 1)
         p_rest = jnp.zeros((E, 0)) if K == 1 else on_rows(p_first > epsilon, rest, jnp.zeros((E, K - 1)))
-        idx, blocked, fallback = first_allowed(jnp.concatenate([p_first[:, None], p_rest], axis=1), epsilon)
+        p_unsafe = jnp.concatenate([p_first[:, None], p_rest], axis=1)
+        idx, blocked, fallback = first_allowed(p_unsafe, epsilon)
     else:
         idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
+        p_unsafe = jnp.zeros((E, K))
     sampled = jnp.take_along_axis(candidates, idx[:, None, None], axis=1)[:, 0]
     executed = jnp.take_along_axis(clipped, idx[:, None, None], axis=1)[:, 0]
     if recovery is not None:
-        dynamics, spec, greedy = recovery
+        dynamics, spec, greedy, risk = recovery
+        check = None if risk is None else jnp.take_along_axis(p_unsafe, idx[:, None], axis=1)[:, 0] > risk
         executed, planned = recover(dynamics, obs, candidates, executed, jax.random.fold_in(key, 1), spec, greedy,
-                                    low=low, high=high)
+                                    low=low, high=high, check=check)
         sampled = jnp.where(planned[:, None], executed, sampled)  # the planner's action is its own sample
     return sampled, executed, gaussian_log_prob(mean, log_std, sampled), candidates, blocked, fallback
 
@@ -524,7 +531,7 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         key, sub = jax.random.split(key)
         sampled, executed, logp, candidates, blocked, fallback = shielded_sample(
             mean, log_std, sub, obs, forest, epsilon, low, high, K, args.shield_trees, query_shield,
-            recovery=(dynamics, spec, lambda s: jnp.clip(actor.apply(actor_params, s)[0], low, high))
+            recovery=(dynamics, spec, lambda s: jnp.clip(actor.apply(actor_params, s)[0], low, high), args.recovery_risk)
             if args.recovery == "model" else None)
         return sampled, executed, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 

@@ -100,6 +100,9 @@ class Args:
     this run's transitions checks the action about to run followed by pi's greedy actions, and where that
     path is predicted to break the constraint, the first action of a sequence predicted to stay safe
     longer runs instead (shield/recovery.py). Default: the variant's (paper: none, plus: model)"""
+    recovery_risk: Optional[float] = None
+    """--recovery model: the model checks only the envs whose executed action the shield gives P(unsafe) above
+    this (a cheap trigger). Default: every env at every step"""
     substitute_gae: Annotated[Optional[Literal["continue", "terminal"]], DESCRIBED] = None
     """GAE on a substituted step: 'continue' follows the executed path; 'terminal' ends pi's episode there with
     return PENALTY (the blocked proposal's, as 'penalty' trains it), so the steps that led to it carry the
@@ -228,6 +231,7 @@ def validate(args: Args):
     require(args.substitute_gae == "continue" or args.substitute_update != "paper",
             "--substitute-gae terminal (plus' default) ends pi's episode in the proposal's failure: with --substitute-update "
             "penalty, both or drop, not paper, which would train the executed action on it (or add --substitute-gae continue)")
+    require(args.recovery_risk is None or 0.0 <= args.recovery_risk < 1.0, "--recovery-risk must be in [0, 1)")
     refusal = args.recovery == "model" and recovery_refusal(spec, args.shield)
     require(not refusal, str(refusal))
     if args.evaluate is None:
@@ -425,14 +429,18 @@ def main(args: Args, spec, checkpoint: dict | None = None) -> None:
         key, sub = jax.random.split(key)
         candidates = jax.random.categorical(sub, logits[:, None, :], shape=(E, K))
         if query_shield:
-            idx, blocked, fallback = first_allowed(jnp.take_along_axis(action_unsafe_prob(forest, obs), candidates, axis=1),
-                                                   epsilon)
+            p_unsafe = jnp.take_along_axis(action_unsafe_prob(forest, obs), candidates, axis=1)
+            idx, blocked, fallback = first_allowed(p_unsafe, epsilon)
         else:
             idx, blocked, fallback = jnp.zeros(E, jnp.int32), jnp.zeros((E, K), bool), jnp.zeros(E, bool)
+            p_unsafe = jnp.zeros((E, K))
         action = jnp.take_along_axis(candidates, idx[:, None], axis=1)[:, 0]
         if args.recovery == "model":  # beyond the paper: where pi's predicted path breaks, the planner's action
             greedy = lambda s: jnp.argmax(actor.apply(actor_params, s), axis=-1)
-            action, _ = recover(dynamics, obs, candidates, action, jax.random.fold_in(sub, 1), spec, greedy, n_actions)
+            check = None if args.recovery_risk is None else (
+                jnp.take_along_axis(p_unsafe, idx[:, None], axis=1)[:, 0] > args.recovery_risk)
+            action, _ = recover(dynamics, obs, candidates, action, jax.random.fold_in(sub, 1), spec, greedy, n_actions,
+                                check=check)
         logp, _ = log_prob_entropy(logits, action)
         return action, logp, value_fn(critic_params, obs), candidates, blocked, fallback, key
 

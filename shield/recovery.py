@@ -141,13 +141,16 @@ def path_safe_steps(arrays, obs, first, policy, spec, n_actions=None):
     return jax.lax.scan(step, init, None, length=HORIZON)[0][3]
 
 
-def recover(arrays, obs, candidates, executed, key, spec, policy, n_actions=None, low=None, high=None):
+def recover(arrays, obs, candidates, executed, key, spec, policy, n_actions=None, low=None, high=None, check=None):
     """`executed` (E[, A]) with the planner's action in the rows it improves, and the mask of those rows.
     The model checks every env's path (`executed`, then `policy`); every env whose path breaks the
     constraint within HORIZON steps is planned for, and a plan replaces `executed` only where it is
     predicted safe for longer. The planner runs only for the envs whose path breaks (`on_rows`), and not
-    before the model's first fit."""
-    n_path = path_safe_steps(arrays, obs, executed, policy, spec, n_actions)
+    before the model's first fit. `check` (E,) bool (--recovery-risk): the model checks only those envs, the
+    others' paths count as safe."""
+    path = lambda rows: path_safe_steps(arrays, obs[rows], executed[rows], policy, spec, n_actions)
+    n_path = (path(jnp.arange(obs.shape[0])) if check is None
+              else on_rows(check, path, jnp.full(obs.shape[0], HORIZON, jnp.int32)))
     breaks = (n_path < HORIZON) & arrays["ready"]
     # the executed action leads the candidates, so its own path is sequence 0 and wins every tie
     led = candidates.at[:, 0].set(executed)

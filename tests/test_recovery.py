@@ -126,6 +126,23 @@ def test_recover_plans_for_every_env_whose_path_breaks_and_only_with_a_fitted_mo
         assert not np.asarray(none).any()
 
 
+def test_recover_checks_only_the_envs_it_is_told_to():
+    model, E = line_model(), 7
+    x = jnp.array([0.12] * (E - 2) + [-0.1, 0.12])[:, None]  # every path but env E - 2's breaks (test above)
+    candidates, executed, key = jnp.zeros((E, 10), jnp.int32), jnp.zeros(E, jnp.int32), jax.random.PRNGKey(0)
+    full, planned_all = recover(model, x, candidates, executed, key, spec=LINE, policy=push_right, n_actions=3)
+    check = jnp.array([True, False, True, False, False, True, False])  # env E - 2 checked, safe: kept
+    action, planned = recover(model, x, candidates, executed, key, spec=LINE, policy=push_right, n_actions=3,
+                              check=check)
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(planned)), [0, 2])
+    np.testing.assert_array_equal(np.asarray(action)[[0, 2]], np.asarray(full)[[0, 2]])  # the same plans
+    np.testing.assert_array_equal(np.asarray(action)[[1, 3, 4, 5, 6]], 0)  # unchecked or safe: executed
+    same, none = recover(model, x, candidates, executed, key, spec=LINE, policy=push_right, n_actions=3,
+                         check=jnp.zeros(E, bool))
+    np.testing.assert_array_equal(same, executed)
+    assert not np.asarray(none).any()
+
+
 def test_on_rows_runs_only_the_flagged_rows_in_the_smallest_slot_that_holds_them():
     assert slot_sizes(16) == (2, 4, 8, 16) and slot_sizes(5) == (2, 4, 5) and slot_sizes(2) == (2,) and slot_sizes(1) == (1,)
     E = 16
