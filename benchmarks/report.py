@@ -36,14 +36,10 @@ PAPER_MARGIN = {env: 1 - PAPER_TABLE2["pspo"][env][0] / PAPER_TABLE2["ppo"][env]
 RETURN_TOLERANCE = 0.05  # PSPO's final return must be within 5% of PPO's, or better
 LAST_EPOCHS = 10  # final return: mean episodic_return over this many last epochs
 SCREEN_LAST_EPOCHS = 5  # the same for the short screening runs
-# The issue's acceptance test for PSPO+: failures at most this share of PPO's, Welch t above this.
+# The acceptance test of PSPO+: failures at most this share of PPO's, Welch t above this.
 ACCEPT_RATIO, ACCEPT_T = 0.5, 2.3
-# The cell-name suffix of the flags that reproduce runs made with the shield defaults before issue 23.
+# The cell-name suffix of the flags that reproduce runs made with the paper's shield fitting and the old memory.
 OLD_DEFAULTS = "_" + flags_tag(("--shield-memory", "20000", "--shield-fit", "paper"))
-PREVIOUS = "_" + flags_tag(("--substitute-gae", "continue"))  # PSPO+ before plus took --substitute-gae terminal
-NO_RECOVERY = "_" + flags_tag(("--recovery", "none", "--substitute-gae", "continue"))  # and --recovery model
-# When the run's first background fit began to be in force at once (commit 87f4bc3; unix time, as run names end).
-FIRST_FIT_AT_ONCE = 1797583058
 PLUS_CELLS = [(e, cell_name(a, f)) for a, e, f in GRIDS["plus"]]  # (env, cell) the acceptance test is run on
 
 TABLE2_ALGOS = ("ppo", "sac", "vpg", "pspo", "pspo_plus")  # the paper's column order, then PSPO+
@@ -315,20 +311,14 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         w(f"{len(resumed)} of the finished runs were interrupted and resumed from a checkpoint (the scripts restart "
           "the episodes in progress at the checkpoint, so such a run is not bit-identical to an uninterrupted one).\n")
 
-    old = {(env, c): [r.metrics.get("shield_fits", [0])[-1] > 0 for r in cells[(env, c)] if r.config.get("shield")
-                      and r.config.get("shield_memory") == 20000 and r.config.get("shield_fit", "paper") == "paper"]
-           for env, c in ordered if OLD_DEFAULTS + "_" not in c + "_"}  # (env, cell) -> whether each old run fitted
-    for fitted, says in ((True, "are not rerun yet: their commands now give other runs"), (False, (
-            "never fitted the shield (ε = 1 never blocks), so the new defaults change only their `shield_memory` "
-            "column (the reservoir's size)"))):
-        if listed := [f"{env} `{c}`" for (env, c), fits in old.items() if fits and any(fits) == fitted]:
-            w(f"{len(listed)} cells ran with the shield defaults before issue 23 (`--shield-memory 20000 --shield-fit "
-              f"paper`) and {says}: " + ", ".join(listed) + ".\n")
-    if late := [f"{env} `{c}`" for env, c in ordered if any(
-            r.config.get("shield_fit") == "background" and r.metrics.get("shield_fits", [0])[-1] > 0
-            and (r.started or 0) < FIRST_FIT_AT_ONCE for r in cells[(env, c)])]:
-        w(f"{len(late)} cells fitted the shield in the background before the run's first fit was put in force at once "
-          "(commit 87f4bc3) and are not rerun yet: their commands now give other runs: " + ", ".join(late) + ".\n")
+    def unfitted_old(r):  # a run with the earlier defaults whose shield was never fitted
+        return (r.config.get("shield") and r.config.get("shield_memory") == 20000
+                and r.config.get("shield_fit", "paper") == "paper" and r.metrics.get("shield_fits", [0])[-1] == 0)
+    if unfitted := [f"{env} `{c}`" for env, c in ordered
+                    if OLD_DEFAULTS + "_" not in c + "_" and any(map(unfitted_old, cells[(env, c)]))]:
+        w(f"{len(unfitted)} cells ran with `--shield-memory 20000 --shield-fit paper`, the defaults before today's, and "
+          "never fitted the shield (ε = 1 never blocks), so today's defaults change only their `shield_memory` column "
+          "(the reservoir's size): " + ", ".join(unfitted) + ".\n")
     w("## Table 2: failed / total episodes over all of training\n")
     w("Failed (ended by a Table 1 violation) / all finished episodes over training: the last row's "
       "`cumulative_failures` / `cumulative_episodes`. The paper gives one number per cell (seeds not stated).\n")
@@ -386,7 +376,7 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         (f_p, _, n_p), (f_b, _, n_b) = ps["failures"], bs["failures"]
         r_p, r_b = ps["final_return"][0], bs["final_return"][0]
         returns, ret_ok = bool(np.isfinite(r_p) and np.isfinite(r_b)), return_ok(r_p, r_b)
-        verdict = ["-"] * 3  # the issue's test, against PPO only
+        verdict = ["-"] * 3  # the paper's claim, tested against PPO only
         if b == "ppo":
             margin = PAPER_MARGIN.get(env, math.nan)  # NaN: never met
             short = [part for part, ok in (("failures", f_b > 0 and 1 - f_p / f_b >= margin), ("return", ret_ok))
@@ -404,11 +394,9 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     w(f"The acceptance test of PSPO+ (`--variant plus`; run_grid.py's `plus` grid): **met** when a cell's mean failed "
       f"episodes are at most {ACCEPT_RATIO} × PPO's, Welch t (as above) is above {ACCEPT_T}, its return is not worse "
       "and its last shield-free `eval_failure_rate` (mean over seeds) is at most PPO's; else **missed** (the parts "
-      f"named). Ratio = failed(cell) / failed(PPO); the last column as above. `<cell>{PREVIOUS}`: the cell before "
-      "`--variant plus` took `--substitute-gae terminal` (issue 22).\n")
+      "named). Ratio = failed(cell) / failed(PPO); the last column as above.\n")
     rows, missed_cells = [], set()
-    for env, c in sorted(PLUS_CELLS + [(e, c + PREVIOUS) for e, c in PLUS_CELLS if (e, c + PREVIOUS) in stats],
-                         key=lambda k: (env_rank(k[0]), k[1].removesuffix(PREVIOUS) != "pspo_plus", k[1])):
+    for env, c in PLUS_CELLS:
         s, p = stats.get((env, c)), stats.get((env, "ppo"))
         if s is None or p is None:
             absent = " and ".join(f"`{x}`" for x, y in ((c, s), ("ppo", p)) if y is None)
@@ -427,22 +415,18 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         w("Where the failures of a missed cell happened (its diagnostics, summed over its seeds):\n")
         w("\n".join(line for line in why if line) + "\n")
 
-    # PSPO+ cells against the PSPO+ of both old defaults: without the recovery too (issue 22)
-    older = {(env, c): next(o for o in (c + OLD_DEFAULTS, c + OLD_DEFAULTS + NO_RECOVERY) if (env, o) in stats)
-             for env, c in ordered if {(env, c + OLD_DEFAULTS), (env, c + OLD_DEFAULTS + NO_RECOVERY)} & set(stats)}
-    before = list(older)
+    before = [(env, c) for env, c in ordered if (env, c + OLD_DEFAULTS) in stats]
     if before:
-        w("## The shield's defaults of issue 23 against the old ones\n")
+        w("## Today's shield fitting against the paper's\n")
         w("The scripts fit the shield on a 5000-row safe reservoir, on another thread (`--shield-memory 5000 "
-          "--shield-fit background`); before issue 23, on 20000 rows, each fit in force at once. Each cell rerun with "
-          f"the new defaults beside its runs with the old ones (`<cell>{OLD_DEFAULTS}`, the flags that reproduce "
-          f"them; PSPO+ cells: `<cell>{OLD_DEFAULTS}{NO_RECOVERY}`, also before plus took `--recovery model` and "
-          "`--substitute-gae terminal`). Welch t as above, the old runs in PPO's place: negative, more failures now.\n")
+          "--shield-fit background`); the paper's schedule puts each fit in force at once, here with the earlier "
+          f"default of 20000 rows (`<cell>{OLD_DEFAULTS}`, the flags that reproduce it). Each cell beside its runs "
+          "with the paper's fitting; Welch t as above, those runs in PPO's place: negative, more failures now.\n")
         rows = []
         for env, c in before:
-            s, old = stats[(env, c)], stats[(env, older[(env, c)])]
-            rows.append([env, f"`{c}` / `{older[(env, c)]}`", f"{s['failures'][2]}, {old['failures'][2]}", pair(s, old, "failures", std=True),
-                         tfmt(welch_t(s, old)), pair(s, old, "final_return")])
+            s, old = stats[(env, c)], stats[(env, c + OLD_DEFAULTS)]
+            rows.append([env, f"`{c}` / `{c + OLD_DEFAULTS}`", f"{s['failures'][2]}, {old['failures'][2]}",
+                         pair(s, old, "failures", std=True), tfmt(welch_t(s, old)), pair(s, old, "final_return")])
         table(w, "environment | cell (new / old) | n (new, old) | failed new / old | Welch t | final return new / old", rows)
 
     shield_cells = [(env, c) for env, c in ordered if algo_of_cell(c) in SHIELD_ALGOS]
