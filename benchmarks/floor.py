@@ -1,4 +1,4 @@
-"""The floor (issue 22): per environment, the share of episodes no policy could save, and what it makes of PPO's.
+"""The floor: per environment, the share of episodes no policy could save, and what it makes of PPO's.
 
     python benchmarks/floor.py                                   # the four paper envs -> results/floor.json
     python benchmarks/floor.py --envs LunarLander-v3 --seeds 20 --out /tmp/floor.json

@@ -12,7 +12,7 @@ finished runs, resumes interrupted ones and starts the rest; it leaves alone run
 and refuses other flags in an existing directory. Ctrl-C: each run checkpoints after its epoch and exits (twice: at
 once; thrice: killed); the runs have sessions of their own (use nohup or tmux). Exit status: 0 all finished, 1 some
 failed, 2 bad arguments, 75 some held by another process, 130 interrupted. Invocations but --dry-run are logged to
-`<root>/grid_commands.jsonl` for benchmarks/report.py. More: README.md, "Experiments: the grid runner, ...".
+`<root>/grid_commands.jsonl` for benchmarks/report.py. More: docs/usage.md, "The grid runner".
 """
 
 import argparse
@@ -49,7 +49,7 @@ ALGOS = {
     "aux_only": ("pspo_discrete.py", "pspo_continuous.py", ("--no-shield",)),
     "vpg": ("baselines/vpg_discrete.py", "baselines/vpg_continuous.py", ()),  # BASE3
     "sac": (None, "baselines/sac_continuous.py", ()),  # BASE2
-    "pspo_plus": ("pspo_discrete.py", "pspo_continuous.py", ("--variant", "plus")),  # PSPO+ (README)
+    "pspo_plus": ("pspo_discrete.py", "pspo_continuous.py", ("--variant", "plus")),  # PSPO+ (docs/pspo-plus.md)
 }
 
 EPS_SWEEP = ("0.5", "0.7", "0.8", "0.9", "1.0")  # Fig. 3 of the paper, InvertedPendulum

@@ -1,4 +1,4 @@
-"""Speed of PSPO+ against PPO and its targets (issues 17 and 41), on the four paper environments.
+"""Speed of PSPO+ against PPO and its targets, on the four paper environments.
 
 Run by hand, never part of the tests:
 
@@ -8,7 +8,7 @@ Run by hand, never part of the tests:
 
 It prints the markdown report, written to --out as well (default benchmarks/SPEED.md): 1. whole runs side by
 side (PSPO+ against PPO on each env, and at the README's LunarLanderContinuous --epsilon 0.85) and where each
-run's seconds went, phase by phase, 2. start-up, and the issues' targets: met or missed.
+run's seconds went, phase by phase, 2. start-up, and the targets: met or missed.
 """
 
 from __future__ import annotations
@@ -43,8 +43,7 @@ PPO_FLAGS = ("--no-shield", "--no-aux")  # the PPO ablation, the paper's BASE1
 USER_FLAGS = ("--epsilon", "0.85")  # the README's LunarLanderContinuous command (Table 1's epsilon 1 never blocks)
 QUICK_BUDGET = {"epochs": 1, "steps_per_epoch": 256}  # --quick's whole runs, where --epochs / --steps-per-epoch are unset
 
-# Targets of issues 17 and 41: whole runs side by side (41), the fit share of a PSPO run and process start to
-# the first env step (17).
+# Targets: whole runs side by side, the fit share of a PSPO run and process start to the first env step.
 TARGET_PLUS_OVER_PPO = 1.5
 TARGET_FIT_SHARE = 0.10
 TARGET_FIRST_STEP_S = 2.0
@@ -254,7 +253,7 @@ def whole_run_row(c: dict, r: dict) -> list:
 
 
 def build_report(ctx: dict) -> str:
-    L = ["# PSPO-JAX speed (issues 17 and 41)", "",
+    L = ["# PSPO-JAX speed", "",
          f"- date: {ctx['date']}",
          f"- command: `{ctx['command']}`",
          f"- machine: {ctx['platform']}, {ctx['cpus']} CPUs, jax backend {ctx['backend']}",
@@ -301,10 +300,9 @@ def build_report(ctx: dict) -> str:
     L += [f"- Process start to the first env step of `python {shlex.join(cmd)}`, warm compilation cache: "
           f"median {fmt(median(ts), '.2f')} s ({joined(ts, '.2f')})" for cmd, ts in ctx.get("first_step", [])]
 
-    L += ["", "## Targets (issues 17 and 41)", "",
+    L += ["", "## Targets", "",
           "For a missed target, the last column says where the measured time went (medians over the pairs). "
-          "What was done, and what is left for a decision because it would change results: README.md, "
-          "section Performance.", ""]
+          "What was done for speed: docs/design.md, section Speed.", ""]
     verdict = {None: "n/a", True: "**met**", False: "**missed**"}
     L += table(["target", "measured", "verdict", "where the time goes (missed targets)"], "llll",
                ([name, measured, verdict[ok], why if ok is False else ""] for name, measured, ok, why in targets(ctx)))

@@ -6,7 +6,7 @@
 
 The agent passes `--algo=pspo --env_id=CartPole-v1 --seed=1`; the run goes where and as benchmarks/run_grid.py would
 run it, with `--track` (to the agent's wandb run). `sac` on a discrete env has no script: that point logs an empty
-wandb run marked `skipped` and exits 0. Report on the union of all machines' roots (README.md, "On many machines").
+wandb run marked `skipped` and exits 0. Report on the union of all machines' roots (docs/usage.md, "On many machines").
 """
 
 import argparse

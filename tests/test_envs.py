@@ -1,7 +1,7 @@
 """Table 1 constraints, the safety wrapper, SAME_STEP vector envs and the id aliases.
 
-Every expectation here is written out by hand from the paper's Table 1 and GUIDE 1-2 (bounds,
-observation layouts, penalties, ids), not read back from `shield.envs`."""
+Every expectation here is written out by hand from the paper's Table 1, docs/decisions.md 1.6-1.7 and
+gymnasium's observation layouts (bounds, layouts, penalties, ids), not read back from `shield.envs`."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from shield.envs import (SafetyWrapper, UnknownEnvError, make_env, make_vector_e
 
 # -- hand-written references ----------------------------------------------------------------------
 
-# Observation index of each constrained quantity (GUIDE 2), independent of the specs' obs_names.
+# Observation index of each constrained quantity (gymnasium's layout), independent of the specs' obs_names.
 POLE_LAYOUT = {
     "CartPole-v1": {"x": 0, "x_dot": 1, "theta": 2, "theta_dot": 3},
     "InvertedPendulum-v5": {"x": 0, "theta": 1, "x_dot": 2, "theta_dot": 3},

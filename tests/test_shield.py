@@ -436,7 +436,7 @@ def test_allowed_is_p_at_most_epsilon():
     shield.epsilon = 0.0
     np.testing.assert_array_equal(shield.allowed(obs, actions), ref == 0)
     shield.epsilon = 1.0
-    assert shield.allowed(obs, actions).all()  # epsilon = 1 never blocks (GUIDE 1.1)
+    assert shield.allowed(obs, actions).all()  # epsilon = 1 never blocks (docs/decisions.md 1.1)
 
 
 def test_memory_with_unsafe_samples_only():
