@@ -86,7 +86,7 @@ class Args:
     """run the auxiliary phase and AuxUpdate (with --no-shield: BASE1, PPO with penalty)"""
     variant: Literal["paper", "plus"] = "paper"
     """'paper': Algorithm 1 as published; 'plus': PSPO+, the departures below chosen from the screening
-    (README). Options given explicitly override the variant's values"""
+    (docs/pspo-plus.md). Explicit options override the variant's values"""
 
     # beyond the paper: each option defaults to its variant's value (paper: the first choice listed)
     substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty", "both"]], described("{paper,drop,penalty,both}")] = None
@@ -112,7 +112,7 @@ class Args:
     failure pi was saved from, as PPO's failures do. Default: the variant's (paper: continue, plus: terminal)"""
     penalty_std_weight: float = 1.0
     """share W of the 'penalty' rows' gradient that reaches the log-std, one parameter for every state (0: they train
-    the mean only): pushing down a proposal drawn near the mean widens pi everywhere (README, Results). plus: 1"""
+    the mean only): pushing down a proposal drawn near the mean widens pi everywhere (docs/pspo-plus.md). plus: 1"""
     penalty_std_schedule: Annotated[Optional[Literal["constant", "linear"]], described("{constant,linear}")] = None
     """W over the run: 'constant', or 'linear': W * (1 - (epoch - 1) / epochs), the full push while pi explores
     out of the early failures, fading as it should come to rest. Default: the variant's (paper: constant, plus: linear)"""

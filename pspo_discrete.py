@@ -76,7 +76,7 @@ class Args:
     """run the auxiliary phase and AuxUpdate (with --no-shield: BASE1, PPO with penalty)"""
     variant: Literal["paper", "plus"] = "paper"
     """'paper': Algorithm 1 as published; 'plus': PSPO+, the departures below chosen from the screening
-    (README). Options given explicitly override the variant's values"""
+    (docs/pspo-plus.md). Explicit options override the variant's values"""
 
     # beyond the paper: each option defaults to its variant's value (paper: the first choice listed)
     substitute_update: Annotated[Optional[Literal["paper", "drop", "penalty", "both"]], described("{paper,drop,penalty,both}")] = None
@@ -122,7 +122,7 @@ class Args:
     """PPO clipping range"""
     ent_coef: Annotated[Optional[float], described("FLOAT")] = None
     """entropy bonus beta_s (policy and aux phases). Default: the variant's (paper: 0.01; plus: 0.004, because
-    its substitution penalties, each pushing a likely proposal down, hold pi's entropy up: README)"""
+    its substitution penalties, each pushing a likely proposal down, hold pi's entropy up: docs/pspo-plus.md)"""
     max_grad_norm: float = 0.5
     """global gradient-norm clip"""
     hidden: int = 64

@@ -66,7 +66,7 @@ def package_versions() -> dict:
 
 def cpu_model() -> str:
     """The CPU's model name (/proc/cpuinfo on Linux): results are bit-identical only on the same model
-    with the same number of cores (README, "Reproducibility")."""
+    with the same number of cores (docs/usage.md, "Reproducibility")."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
