@@ -184,6 +184,8 @@ class Args:
     eval_shield: bool = False
     """with --evaluate: act under the run's saved shield (the greedy action is the first candidate, then draws from
     pi; the first allowed is executed), and its recovery where it trained with one; report how often each acted"""
+    eval_recovery: bool = True
+    """with --eval-shield: the run's recovery after the forest where it trained with one (off: the forest alone)"""
     capture_video: bool = False
     """with --evaluate: record the first episode as RUN_DIR/videos/evaluate-episode-0.mp4"""
 
@@ -198,10 +200,8 @@ def validate(args: Args):
     for name, value in VARIANTS[args.variant].items():  # explicit flags override the variant
         if getattr(args, name) is None:
             setattr(args, name, value)
-    args.epochs = spec.epochs if args.epochs is None else args.epochs
-    args.epsilon = spec.epsilon if args.epsilon is None else args.epsilon
-    args.penalty = spec.penalty if args.penalty is None else args.penalty
-    args.n_ss_update = spec.n_ss_update if args.n_ss_update is None else args.n_ss_update
+    for name in ("epochs", "epsilon", "penalty", "n_ss_update"):  # the env's Table 1 and 2 values where unset
+        setattr(args, name, getattr(spec, name) if getattr(args, name) is None else getattr(args, name))
     require(0.0 <= args.epsilon <= 1.0, f"--epsilon must be in [0, 1], got {args.epsilon}")
     for name in ("epochs", "steps_per_epoch", "num_envs", "n_ss_update", "n_max_samp", "update_epochs",
                  "num_minibatches", "aux_epochs", "distill_epochs", "hidden", "shield_trees", "shield_memory",

@@ -415,6 +415,8 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         w("Where the failures of a missed cell happened (its diagnostics, summed over its seeds):\n")
         w("\n".join(line for line in why if line) + "\n")
 
+    deployment_section(w, os.path.join(out_dir, "deployment"))
+
     before = [(env, c) for env, c in ordered if (env, c + OLD_DEFAULTS) in stats]
     if before:
         w("## Today's shield fitting against the paper's\n")
@@ -515,6 +517,30 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     with open(out, "w") as f:
         f.write(text)
     return text
+
+
+def deployment_section(w, root: str) -> None:
+    """Final agents deployed: the failure rate of `--evaluate RUN --eval-episodes 200` lines filed as
+    <root>/<env>/<cell>/seed<N>/<mode>.txt (mode: free, forest, recovery), per cell and mode over seeds."""
+    found = {}  # (env, cell, mode) -> [(failure rate, return)]
+    for path in sorted(glob.glob(os.path.join(root, "*", "*", "seed*", "*.txt"))):
+        env, cell, _, mode = os.path.relpath(path, root)[:-4].split(os.sep)
+        if m := re.search(r"return (-?[\d.]+) .*failure rate ([\d.]+)", open(path).read()):
+            found.setdefault((env, cell, mode), []).append((float(m.group(2)), float(m.group(1))))
+    if not found:
+        return
+    w("## Final agents deployed\n")
+    w("Each seed's final actor (runs trained again on one machine with their actors kept, outside results/runs), 200 "
+      "greedy episodes per seed and mode by the scripts' own `--evaluate RUN --eval-episodes 200`: `free` alone, `forest` "
+      "with `--eval-shield --no-eval-recovery`, `recovery` with `--eval-shield` (the forest, then the recovery, as in "
+      "training). Failure rate and return: mean ± std over seeds; ratio: against PPO's final actor (`free`).\n")
+    rows = []
+    for env, cell, mode in sorted(found, key=lambda k: (env_rank(k[0]), k[1] != "ppo", k[1], k[2] != "free", k[2])):
+        rates, returns = zip(*found[(env, cell, mode)])
+        ppo = [r for r, _ in found.get((env, "ppo", "free"), [])]
+        rows.append([env, f"`{cell}`", mode, len(rates), fmt(*mean_std(rates)[:2], digits=3),
+                     f"{np.mean(rates) / np.mean(ppo):.2f}" if ppo and np.mean(ppo) > 0 else "-", fmt(*mean_std(returns)[:2])])
+    table(w, "environment | cell | mode | n | failure rate | ratio to PPO | return", rows)
 
 
 def runs_and_commands(w, root: str, runs: list[RunInfo], heading: str, what: str = "", *extra: str) -> None:

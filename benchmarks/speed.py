@@ -35,7 +35,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from shield import resolve_env  # noqa: E402
-from shield.runs import ArgumentError, check_output_dir, check_output_file, package_versions  # noqa: E402
+from shield.runs import ArgumentError, check_output_dir, check_output_file, cpu_identity, package_versions  # noqa: E402
 
 PAPER_ENVS = ("CartPole-v1", "LunarLander-v2", "InvertedPendulum-v2", "LunarLanderContinuous-v2")
 SCRIPT = {True: "pspo_discrete.py", False: "pspo_continuous.py"}  # by EnvSpec.discrete
@@ -221,21 +221,6 @@ def first_step_seconds(cmd: tuple[str, ...], repeats: int, timeout: float) -> li
 
 
 # -- report ---------------------------------------------------------------------------------------
-def cpu_description() -> str:
-    """The first CPU of /proc/cpuinfo: hosts of one machine class differ, and the per-step Python cost with them."""
-    fields = {}
-    with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
-        for line in f.read().split("\n\n")[0].splitlines():
-            key, _, value = line.partition(":")
-            fields[key.strip()] = value.strip()
-    parts = [fields.get("model name", platform.processor() or platform.machine())]
-    if "model" in fields:
-        parts.append(f"family {fields.get('cpu family', '?')} model {fields['model']} stepping {fields.get('stepping', '?')}")
-    if "cpu MHz" in fields:
-        parts.append(f"{float(fields['cpu MHz']):.0f} MHz")
-    return ", ".join(parts)
-
-
 def table(header: list[str], align: str, rows) -> list[str]:
     """Markdown table lines; `align` has a letter a column (l or r); short rows end in empty cells."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" if a == "r" else "---" for a in align) + "|"]
@@ -378,7 +363,7 @@ def main(argv=None) -> None:
     python = os.path.relpath(sys.executable) if sys.executable.startswith(os.getcwd()) else sys.executable
     ctx = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
            "command": shlex.join([python, *sys.argv]),
-           "platform": f"{platform.platform()}, {platform.machine()}, {cpu_description()}",
+           "platform": f"{platform.platform()}, {platform.machine()}, " + ", ".join(cpu_identity().values()),
            "cpus": os.cpu_count(), "backend": jax.default_backend(),
            "load_before": ", ".join(f"{x:.2f}" for x in os.getloadavg()),
            "versions": package_versions(), "budget_override": shlex.join(budget_flags(args)),

@@ -64,17 +64,30 @@ def package_versions() -> dict:
     return versions
 
 
-def cpu_model() -> str:
-    """The CPU's model name (/proc/cpuinfo on Linux): results are bit-identical only on the same model
-    with the same number of cores (docs/usage.md, "Reproducibility")."""
+# The instruction-set extensions XLA's CPU compiler targets when it builds for the host: with another set it
+# emits other kernels (AVX-512 against AVX2 vectors), and the floats of a run can differ from the first epoch.
+VECTOR_EXTENSIONS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw", "avx512vl",
+                     "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "asimd", "sve", "sve2")
+
+
+def cpu_identity() -> dict:
+    """What decides whether two machines give bit-identical runs, besides the core count (usable_cpus):
+    `cpu` the model name, `cpu_id` its family / model / stepping (two "AMD EPYC" differ there), and
+    `cpu_vector` the vector extensions XLA compiles for (/proc/cpuinfo on Linux; docs/usage.md, "Reproducibility")."""
+    fields = {}
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+            for line in f.read().split("\n\n")[0].splitlines():  # the first CPU
+                key, _, value = line.partition(":")
+                fields[key.strip()] = value.strip()
     except OSError:
         pass
-    return platform.processor() or platform.machine()
+    cpu_id = " ".join(f"{name} {fields[key]}" for name, key in (("family", "cpu family"), ("model", "model"),
+                                                                 ("stepping", "stepping"), ("part", "CPU part"))
+                      if key in fields)
+    flags = set((fields.get("flags") or fields.get("Features") or "").split())
+    return {"cpu": fields.get("model name") or platform.processor() or platform.machine(), "cpu_id": cpu_id,
+            "cpu_vector": " ".join(x for x in VECTOR_EXTENSIONS if x in flags)}
 
 
 def usable_cpus() -> int:
@@ -201,7 +214,7 @@ def to_host(train_state) -> dict:
 
 
 # -- A finished run as an agent: load(run_dir).predict(obs), and --evaluate RUN_DIR ---------------
-EVALUATE_FLAGS = ("evaluate", "eval_episodes", "eval_shield", "capture_video", "quiet")
+EVALUATE_FLAGS = ("evaluate", "eval_episodes", "eval_shield", "eval_recovery", "capture_video", "quiet")
 EVAL_SEED_OFFSET, SHIELD_KEY_OFFSET = 20_000, 30_000  # --evaluate's episodes, and its candidate draws
 
 
@@ -322,7 +335,7 @@ def load_run(run_dir, args_class, script: str, validate, main) -> Agent:
     return main(args, spec, None)
 
 
-def play(agent: Agent, episodes: int, shielded: bool, video_dir: str | None = None) -> dict:
+def play(agent: Agent, episodes: int, shielded: bool, video_dir: str | None = None, recovery: bool = True) -> dict:
     """--evaluate: `episodes` episodes one after another on seeds eval_seed, eval_seed + 1, ..., through
     agent.predict, as a user's own loop would (README). Per episode `returns`, `lengths`, `failed`;
     over the steps, `steps`, `blocked` (the greedy action refused), `fallbacks` (every candidate) and
@@ -337,7 +350,7 @@ def play(agent: Agent, episodes: int, shielded: bool, video_dir: str | None = No
             obs, _ = env.reset(seed=agent.eval_seed + i)
             done = False
             while not done:
-                action, info = agent.predict(obs, deterministic=True, shielded=shielded)
+                action, info = agent.predict(obs, deterministic=True, shielded=shielded, recovery=recovery)
                 obs, reward, terminated, truncated, step_info = env.step(action)
                 returns[i] += reward
                 lengths[i] += 1
@@ -350,7 +363,7 @@ def play(agent: Agent, episodes: int, shielded: bool, video_dir: str | None = No
         env.close()  # RecordVideo writes the mp4 here at the latest
     return {"returns": returns, "lengths": lengths, "failed": failed, "steps": int(lengths.sum()),
             "blocked": blocked, "fallbacks": fallbacks, "recovered": recovered,
-            "recovery": shielded and getattr(agent.shield, "dynamics", None) is not None}
+            "recovery": shielded and recovery and getattr(agent.shield, "dynamics", None) is not None}
 
 
 def evaluation_line(result: dict, run_dir: str, shielded: bool) -> str:
@@ -389,7 +402,7 @@ def evaluate_run(agent: Agent, args) -> None:
         require("rgb_array" in modes, f"--capture-video: {agent.spec.gym_id} cannot render frames (its render_modes "
                                       f"are {modes}; recording needs 'rgb_array')")
     try:
-        result = play(agent, args.eval_episodes, shielded, video_dir)
+        result = play(agent, args.eval_episodes, shielded, video_dir, getattr(args, "eval_recovery", True))
     except (ArgumentError, EnvSpecError):
         raise
     except Exception as e:
@@ -435,7 +448,7 @@ def parse(args_class, script: str, validate, argv=None, flag: str = "--evaluate"
                  if f.name not in EVALUATE_FLAGS and getattr(args, f.name) != getattr(defaults, f.name)]
         if given:
             raise ArgumentError(f"--evaluate loads a run with its saved arguments: only --eval-episodes, --eval-shield, "
-                                f"--capture-video and --quiet may come with it (got {', '.join(given)})")
+                                f"--no-eval-recovery, --capture-video and --quiet may come with it (got {', '.join(given)})")
         config = load_finished_run(args.evaluate, script, flag)
         fields = {f.name for f in dataclasses.fields(args_class)}
         saved = args_class(**{k: v for k, v in config.items() if k in fields - set(EVALUATE_FLAGS)})
@@ -444,8 +457,9 @@ def parse(args_class, script: str, validate, argv=None, flag: str = "--evaluate"
         require(not args.capture_video or os.access(args.evaluate, os.W_OK),
                 f"--capture-video: {args.evaluate!r} is not writable")
         return args, validate(args), None
-    require(not (getattr(args, "eval_shield", False) or getattr(args, "capture_video", False)),
-            "--eval-shield and --capture-video go with --evaluate RUN_DIR")
+    require(not (getattr(args, "eval_shield", False) or getattr(args, "capture_video", False)
+                 or not getattr(args, "eval_recovery", True)),
+            "--eval-shield, --no-eval-recovery and --capture-video go with --evaluate RUN_DIR")
     if args.resume is not None:
         # Anything else given would be silently replaced by the saved arguments: refuse it instead.
         defaults = args_class()
@@ -575,7 +589,7 @@ class Run:
             self.dir = _unique_dir(os.path.join(args.output_dir, run_name))
             run_name = os.path.basename(self.dir)
             self.config = {**dataclasses.asdict(args), **(extra_config or {}), "run_name": run_name, "script": script,
-                           "versions": package_versions(), "cpu": cpu_model(), "cpus": usable_cpus(), "command": sys.argv}
+                           "versions": package_versions(), **cpu_identity(), "cpus": usable_cpus(), "command": sys.argv}
             _atomic_write(self.path("config.json"), json.dumps(self.config, indent=2, default=str).encode())
             self._csv_file = open(self.path("metrics.csv"), "w", newline="")
             self._csv = csv.DictWriter(self._csv_file, fieldnames=columns)
@@ -586,7 +600,7 @@ class Run:
             with open(self.path("config.json")) as f:
                 self.config = json.load(f)
             self.config.setdefault("resumed", []).append({"epoch": resume_epoch, "command": sys.argv,
-                                                          "versions": package_versions(), "cpu": cpu_model(),
+                                                          "versions": package_versions(), **cpu_identity(),
                                                           "cpus": usable_cpus()})
             _atomic_write(self.path("config.json"), json.dumps(self.config, indent=2, default=str).encode())
             with open(self.path("metrics.csv"), newline="") as f:

@@ -217,6 +217,7 @@ def test_evaluate_refuses_what_is_not_a_finished_run_of_that_script(tmp_path, pl
         ("pspo_discrete.py", ["--evaluate", run_dir, "--epsilon", "0.5"], "only --eval-episodes, --eval-shield"),
         ("pspo_discrete.py", ["--evaluate", run_dir, "--eval-episodes", "0"], "--eval-episodes must be positive"),
         ("pspo_discrete.py", ["--eval-shield"], "go with --evaluate RUN_DIR"),
+        ("pspo_continuous.py", ["--no-eval-recovery"], "go with --evaluate RUN_DIR"),
         ("pspo_discrete.py", ["--evaluate", run_dir, "--eval-shield"], "was never fitted"),
         ("pspo_discrete.py", ["--evaluate", results_run], "keeps no saved actor"),
         ("pspo_discrete.py", ["--evaluate", corrupt, "--eval-shield"], "--eval-shield: cannot read"),
@@ -264,8 +265,8 @@ def record_predictions(monkeypatch):
 
     calls, predict = [], Agent.predict
 
-    def recording(self, obs, deterministic=True, shielded=False):
-        action, info = predict(self, obs, deterministic, shielded)
+    def recording(self, obs, deterministic=True, shielded=False, recovery=True):
+        action, info = predict(self, obs, deterministic, shielded, recovery)
         calls.append((shielded, np.asarray(action).tolist(), info.get("blocked")))
         return action, info
     monkeypatch.setattr(Agent, "predict", recording)
@@ -398,3 +399,5 @@ def test_a_plus_agent_deploys_with_its_recovery_as_it_trained(tmp_path):
     steps, = map(int, re.search(r"blocked the greedy action at \d+ of (\d+) steps", on["stdout"]).groups())
     recovered = int(re.search(r"the recovery replaced the action at (\d+) steps", on["stdout"]).group(1))
     assert 0 <= recovered <= steps
+    forest = evaluate("pspo_discrete.py", run_dir, "--eval-episodes", "1", "--eval-shield", "--no-eval-recovery")
+    assert "blocked the greedy action" in forest["stdout"] and "recovery" not in forest["stdout"]

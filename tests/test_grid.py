@@ -511,3 +511,25 @@ def test_report_default_screen_root_only_with_the_default_root(tmp_path, monkeyp
     assert "## Screening runs" not in open("b/README.md").read()
     assert report.main(["--root", "replication", "--out", "c/README.md", "--screen-root", "results/screen"]) == 0
     assert "## Screening runs" in open("c/README.md").read()
+
+
+def test_report_deployment_table_by_hand(tmp_path):
+    """The final agents' --evaluate lines filed beside the report: failure rate per cell and mode over seeds."""
+    root = str(tmp_path / "runs")
+    job = rg.plan(algos=["ppo"], envs=["CartPole-v1"], seeds=[1], epochs=2)[0]
+    make_run(job.seed_dir(root), name="CartPole-v1__ppo__1__1", rows=SEED1[:2])
+    line = ("/x: 200 episodes, greedy, shield {}: return {} ± 1.00, failure rate {} ({} failed), length 90.0\n")
+    lines = {("ppo", 1, "free"): ("off", "100.00", "0.300", 60), ("ppo", 2, "free"): ("off", "120.00", "0.200", 40),
+             ("pspo_plus", 1, "free"): ("off", "150.00", "0.150", 30),
+             ("pspo_plus", 1, "recovery"): ("on", "160.00", "0.050", 10),
+             ("pspo_plus", 2, "recovery"): ("on", "170.00", "0.100", 20)}
+    for (cell, seed, mode), fields in lines.items():
+        path = tmp_path / "out" / "deployment" / "LunarLander-v2" / cell / f"seed{seed}" / f"{mode}.txt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(line.format(*fields))
+    text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
+    assert "## Final agents deployed" in text
+    # PPO 0.3 and 0.2 -> 0.250 ± 0.071; PSPO+ with the recovery 0.05 and 0.1 -> 0.075 ± 0.035, 0.075 / 0.25 = 0.30
+    assert "| LunarLander-v2 | `ppo` | free | 2 | 0.250 ± 0.071 | 1.00 | 110.0 ± 14.1 |" in text
+    assert "| LunarLander-v2 | `pspo_plus` | free | 1 | 0.150 | 0.60 | 150.0 |" in text
+    assert "| LunarLander-v2 | `pspo_plus` | recovery | 2 | 0.075 ± 0.035 | 0.30 | 165.0 ± 7.1 |" in text

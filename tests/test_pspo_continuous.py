@@ -152,7 +152,7 @@ def test_shielded_sample_matches_sklearn_and_first_allowed():
     out = jax.jit(pc.shielded_sample, static_argnums=(8, 9, 10))(
         jnp.asarray(mean), jnp.asarray(log_std), jax.random.PRNGKey(0), jnp.asarray(obs), shield.arrays,
         np.float32(eps), low, high, K, shield.n_estimators, True)
-    sampled, executed, logp, cands, blocked, fallback = map(np.asarray, out)
+    sampled, executed, logp, cands, blocked, fallback, _ = map(np.asarray, out)
     assert cands.shape == (E, K, 1) and sampled.shape == executed.shape == (E, 1)
 
     # Reference: sklearn on [obs, clipped candidate], first allowed, fallback to the first.
@@ -177,7 +177,7 @@ def test_logp_of_unclipped_sample_while_executed_and_shield_see_clipped():
     obs = np.random.default_rng(4).normal(size=(E, 4)).astype(np.float32)
     mean = np.full((E, 1), 5.0, np.float32)
     log_std = np.full((E, 1), -3.0, np.float32)
-    sampled, executed, logp, cands, blocked, fallback = map(np.asarray, pc.shielded_sample(
+    sampled, executed, logp, cands, blocked, fallback, planned = map(np.asarray, pc.shielded_sample(
         jnp.asarray(mean), jnp.asarray(log_std), jax.random.PRNGKey(1), jnp.asarray(obs), shield.arrays,
         np.float32(0.5), jnp.array([-3.0]), jnp.array([3.0]), K, shield.n_estimators))
     # sklearn itself agrees: the raw samples would be blocked, their clipped versions are allowed.
@@ -198,10 +198,11 @@ def test_no_shield_takes_the_single_candidate():
     E = 4
     mean, log_std = jnp.zeros((E, 2)), jnp.zeros((E, 2))
     forest = AdaptiveShield(3, action_dim=2, n_estimators=5).arrays
-    sampled, executed, logp, cands, blocked, fallback = pc.shielded_sample(
+    sampled, executed, logp, cands, blocked, fallback, planned = pc.shielded_sample(
         mean, log_std, jax.random.PRNGKey(0), jnp.zeros((E, 3)), forest, np.float32(0.0),
         -jnp.ones(2) * 0.1, jnp.ones(2) * 0.1, 1, 5, False)
     assert cands.shape == (E, 1, 2) and not np.asarray(blocked).any() and not np.asarray(fallback).any()
+    assert not np.asarray(planned).any()  # no recovery: nothing planned
     np.testing.assert_array_equal(np.asarray(sampled), np.asarray(cands[:, 0]))
     np.testing.assert_array_equal(np.asarray(executed), np.clip(np.asarray(sampled), -0.1, 0.1))
 

@@ -85,6 +85,14 @@ def test_readme_example_trains_with_both_pspo_scripts(user_dir):
         assert config["script"] == script[:-3] and config["cpus"] == len(os.sched_getaffinity(0))
         models = {line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")}
         assert config["cpu"] in models
+        first = open("/proc/cpuinfo").read().split("\n\n")[0]
+        fields = {line.split(":")[0].strip(): line.split(":", 1)[1].strip() for line in first.splitlines() if ":" in line}
+        field = fields.get
+        if field("cpu family") is not None:  # x86: family and model tell two machines of one name apart
+            assert config["cpu_id"].startswith(f"family {field('cpu family')} model {field('model')} ")
+        flags = (field("flags") or field("Features") or "").split()
+        vector = config["cpu_vector"].split()
+        assert ("avx2" in vector) == ("avx2" in flags) and set(vector) <= set(flags)
         # the spec's defaults (not Table 1's) were applied
         assert (config["epsilon"], config["n_ss_update"]) == ((0.8, 20) if "Corridor" in env_id else (0.9, 20))
         metrics = rows(run_dir)
