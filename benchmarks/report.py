@@ -530,10 +530,13 @@ def deployment_section(w, root: str) -> None:
     if not found:
         return
     w("## Final agents deployed\n")
-    w("Each seed's final actor (runs trained again on one machine with their actors kept, outside results/runs), 200 "
-      "greedy episodes per seed and mode by the scripts' own `--evaluate RUN --eval-episodes 200`: `free` alone, `forest` "
-      "with `--eval-shield --no-eval-recovery`, `recovery` with `--eval-shield` (the forest, then the recovery, as in "
-      "training). Failure rate and return: mean ± std over seeds; ratio: against PPO's final actor (`free`).\n")
+    w("Each seed's final actor, 200 greedy episodes per seed and mode by the scripts' own `--evaluate RUN "
+      "--eval-episodes 200`: `free` alone, `forest` with `--eval-shield --no-eval-recovery`, `recovery` with "
+      "`--eval-shield` (the forest, then the recovery, as in training). The runs were trained again on one machine to "
+      "keep their actors (`python benchmarks/run_grid.py --seeds 1 2 3 4 5 --root DIR` with `--algos pspo_plus --envs "
+      "LunarLander-v2`, `--algos pspo_plus --envs LunarLanderContinuous-v2 --variant '--epsilon 0.85'` and `--algos ppo "
+      "--envs LunarLander-v2 LunarLanderContinuous-v2`); their config.json and metrics.csv are filed beside the lines. "
+      "Failure rate and return: mean ± std over seeds; ratio: against PPO's final actor (`free`).\n")
     rows = []
     for env, cell, mode in sorted(found, key=lambda k: (env_rank(k[0]), k[1] != "ppo", k[1], k[2] != "free", k[2])):
         rates, returns = zip(*found[(env, cell, mode)])
