@@ -311,14 +311,6 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
         w(f"{len(resumed)} of the finished runs were interrupted and resumed from a checkpoint (the scripts restart "
           "the episodes in progress at the checkpoint, so such a run is not bit-identical to an uninterrupted one).\n")
 
-    def unfitted_old(r):  # a run with the earlier defaults whose shield was never fitted
-        return (r.config.get("shield") and r.config.get("shield_memory") == 20000
-                and r.config.get("shield_fit", "paper") == "paper" and r.metrics.get("shield_fits", [0])[-1] == 0)
-    if unfitted := [f"{env} `{c}`" for env, c in ordered
-                    if OLD_DEFAULTS + "_" not in c + "_" and any(map(unfitted_old, cells[(env, c)]))]:
-        w(f"{len(unfitted)} cells ran with `--shield-memory 20000 --shield-fit paper`, the defaults before today's, and "
-          "never fitted the shield (ε = 1 never blocks), so today's defaults change only their `shield_memory` column "
-          "(the reservoir's size): " + ", ".join(unfitted) + ".\n")
     w("## Table 2: failed / total episodes over all of training\n")
     w("Failed (ended by a Table 1 violation) / all finished episodes over training: the last row's "
       "`cumulative_failures` / `cumulative_episodes`. The paper gives one number per cell (seeds not stated).\n")
@@ -461,16 +453,17 @@ def build(root: str, out: str, command: str, screen_root: str | None = None) -> 
     w("Reduction and Welch t as above (with 5 seeds each, |t| above about 2.3 is unlikely to be seed noise: two-sided "
       "5%, ~8 degrees of freedom). `shield_only` = `--no-aux`, `aux_only` = `--no-shield`; a suffix names a flag "
       "(`eps0.7` = `--epsilon 0.7`, `mem20000` = `--shield-memory 20000`, `fitpaper` = `--shield-fit paper`: "
-      "run_grid.py's `ABBREV`). Evaluation: the last `eval_return`, `eval_failure_rate` (greedy, no shield).\n")
+      "run_grid.py's `ABBREV`). Evaluation: the last `eval_return`, `eval_failure_rate` (greedy, no shield). Wall s: "
+      "the seeds' mean `wall_time`, as the grid ran them (two at a time, on the machine of their config.json).\n")
     rows = []
     for env, c in ordered:
         s, p = stats[(env, c)], stats.get((env, "ppo")) if c != "ppo" else None
         rows.append([env, f"`{c}`", s["failures"][2], budget_txt(budgets[(env, c)]), fmt(*s["failures"][:2]),
                      fmt(s["episodes"][0], digits=0), reduction(s, p) if p else "-", tfmt(welch_t(s, p)) if p else "-",
                      fmt(*s["final_return"][:2]), fmt(*s["eval_return"][:2]),
-                     fmt(*s["eval_failure_rate"][:2], digits=2)])
+                     fmt(*s["eval_failure_rate"][:2], digits=2), fmt(s["wall_time"][0], digits=0)])
     table(w, "environment | cell | n | budget | failed | total | reduction vs PPO | Welch t vs PPO | final return "
-          "| eval return | eval failure rate", rows, "No finished run yet.")
+          "| eval return | eval failure rate | wall s", rows, "No finished run yet.")
 
     if screen_root:
         screen_section(w, screen_root, cells)
@@ -530,13 +523,13 @@ def deployment_section(w, root: str) -> None:
     if not found:
         return
     w("## Final agents deployed\n")
-    w("Each seed's final actor, 200 greedy episodes per seed and mode by the scripts' own `--evaluate RUN "
-      "--eval-episodes 200`: `free` alone, `forest` with `--eval-shield --no-eval-recovery`, `recovery` with "
-      "`--eval-shield` (the forest, then the recovery, as in training). The runs were trained again on one machine to "
-      "keep their actors (`python benchmarks/run_grid.py --seeds 1 2 3 4 5 --root DIR` with `--algos pspo_plus --envs "
-      "LunarLander-v2`, `--algos pspo_plus --envs LunarLanderContinuous-v2 --variant '--epsilon 0.85'` and `--algos ppo "
-      "--envs LunarLander-v2 LunarLanderContinuous-v2`); their config.json and metrics.csv are filed beside the lines. "
-      "Failure rate and return: mean ± std over seeds; ratio: against PPO's final actor (`free`).\n")
+    w("Each seed's final actor, 200 greedy episodes per seed and mode by `--evaluate RUN --eval-episodes 200`: `free` "
+      "alone, `forest` with `--eval-shield --no-eval-recovery`, `recovery` with `--eval-shield` (the forest, then the "
+      "recovery, as in training). The runs were trained again on one machine to keep their actors (`python "
+      "benchmarks/run_grid.py --seeds 1 2 3 4 5 --root DIR` with `--algos pspo_plus --envs CartPole-v1 LunarLander-v2`, "
+      "`--algos pspo_plus --envs LunarLanderContinuous-v2 --variant '--epsilon 0.85'` and `--algos ppo --envs "
+      "CartPole-v1 LunarLander-v2 LunarLanderContinuous-v2`); their config.json and metrics.csv are filed beside the lines. Mean ± std over "
+      "seeds; ratio: against PPO's final actor (`free`).\n")
     rows = []
     for env, cell, mode in sorted(found, key=lambda k: (env_rank(k[0]), k[1] != "ppo", k[1], k[2] != "free", k[2])):
         rates, returns = zip(*found[(env, cell, mode)])
@@ -580,10 +573,12 @@ def runs_and_commands(w, root: str, runs: list[RunInfo], heading: str, what: str
                      *(lines[c] for c in folded), "```\n</details>\n"]))
 
 
-def screen_section(w, screen_root: str, cells: dict) -> None:
-    """The runs under `screen_root` against `cells`' (the main root's) `ppo` and `pspo` cut at their budget."""
+def screen_section(w, screen_root: str, cells: dict, only: re.Pattern | None = None) -> None:
+    """The runs under `screen_root` against `cells`' (the main root's) `ppo` and `pspo` cut at their budget; `only`:
+    the table of the cells it matches alone (benchmarks/speed.py's trade-off)."""
     runs, screened = discover(screen_root)
-    w("## Screening runs\n")
+    screened = {k: v for k, v in screened.items() if only is None or only.fullmatch(k[1])}
+    w("" if only else "## Screening runs\n")
     w(f"Short runs under `{display_path(screen_root)}`, each cell against the `ppo` and `pspo` cells of its steps per "
       "epoch cut at its budget (the last epoch, which all its seeds must share). Ratio = failed(cell) / failed(base); "
       f"Welch t as above. Final return: over the budget's last {SCREEN_LAST_EPOCHS} epochs (PPO's too). Wall s: the "
@@ -611,7 +606,8 @@ def screen_section(w, screen_root: str, cells: dict) -> None:
     table(w, "environment | cell | n | budget (epochs × steps) | failed | PPO failed (n) | ratio, Welch t vs PPO "
           "| PSPO failed (n) | ratio, Welch t vs PSPO | final return cell / PPO | wall s", rows,
           "No finished screening run yet.")
-    runs_and_commands(w, screen_root, runs, "###", "screening ")
+    if only is None:
+        runs_and_commands(w, screen_root, runs, "###", "screening ")
 
 
 def display_path(path: str) -> str:

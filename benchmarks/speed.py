@@ -6,9 +6,9 @@ Run by hand, never part of the tests:
     .venv/bin/python benchmarks/speed.py --envs CartPole-v1 --quick  # a smoke test (1 epoch of 256 steps)
     .venv/bin/python benchmarks/speed.py --whole-runs 0         # the start-up timing only
 
-It prints the markdown report, written to --out as well (default benchmarks/SPEED.md): 1. whole runs side by
-side (PSPO+ against PPO on each env, and at the README's LunarLanderContinuous --epsilon 0.85) and where each
-run's seconds went, phase by phase, 2. start-up, and the targets: met or missed.
+It prints the markdown report, also written to --out (benchmarks/SPEED.md): 1. whole runs side by side (PSPO+,
+at --epsilon 0.85 and each part alone, against PPO) and their phases, 2. start-up, 3. the cheaper settings
+screened (results/screen), and the targets: met or missed.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import importlib
 import json
 import os
 import platform
+import re
 import shlex
 import subprocess
 import sys
@@ -36,11 +37,16 @@ import numpy as np  # noqa: E402
 
 from shield import resolve_env  # noqa: E402
 from shield.runs import ArgumentError, check_output_dir, check_output_file, cpu_identity, package_versions  # noqa: E402
+import report  # noqa: E402  (benchmarks/report.py: the screening runs' table)
 
+RUNS_ROOT, SCREEN_ROOT = (os.path.join(REPO, "results", d) for d in ("runs", "screen"))
 PAPER_ENVS = ("CartPole-v1", "LunarLander-v2", "InvertedPendulum-v2", "LunarLanderContinuous-v2")
 SCRIPT = {True: "pspo_discrete.py", False: "pspo_continuous.py"}  # by EnvSpec.discrete
 PPO_FLAGS = ("--no-shield", "--no-aux")  # the PPO ablation, the paper's BASE1
 USER_FLAGS = ("--epsilon", "0.85")  # the README's LunarLanderContinuous command (Table 1's epsilon 1 never blocks)
+# What each part of PSPO+ costs and buys (on CartPole and LunarLanderContinuous); the screened cheaper settings.
+PARTS = {("--recovery", "none"): "the forest alone", ("--epsilon", "1"): "the planner alone"}
+SCREENED = re.compile(r"pspo_plus(_eps0\.85)?_(recovery-(horizon|sequences|risk)[\d.]+|depth16)")
 QUICK_BUDGET = {"epochs": 1, "steps_per_epoch": 256}  # --quick's whole runs, where --epochs / --steps-per-epoch are unset
 
 # Targets: whole runs side by side, the fit share of a PSPO run and process start to the first env step.
@@ -69,7 +75,8 @@ PHASES_PROBE = ("import atexit, json, os, sys, time; sys.argv = sys.argv[1:]; sy
                 "atexit.register(lambda: json.dump(s, open(os.environ['PSPO_PHASES'], 'w')))\n"
                 "import runpy; runpy.run_path(sys.argv[0], run_name='__main__')")
 # The report's phases, each the sum of the probe's labels ('<lambda>': the critic's values at time limits).
-PHASES = {"action selection (pi, shield, recovery)": ("select_action",), "env steps": ("env",),
+SELECTION = "action selection (pi, shield, recovery)"
+PHASES = {SELECTION: ("select_action",), "env steps": ("env",),
           "PPO update, GAE, values": ("policy_phase", "gae", "<lambda>"), "aux phase and AuxUpdate": ("aux_phase", "aux_update"),
           "shield fits and memory": ("fit", "finish_fit", "record_steps"), "dynamics model fits": ("update_dynamics",),
           "evaluation (greedy actions)": ("greedy_action",), "compiles": ("compiles",)}
@@ -90,11 +97,6 @@ def fmt(x, spec=",.0f", none="n/a"):
 
 def joined(xs, spec) -> str:
     return ", ".join(format(x, spec) for x in xs)
-
-
-def at_most(value, target):
-    """None where nothing was measured, else whether `value` <= `target`."""
-    return None if value is None else value <= target
 
 
 def run(cmd: list[str], timeout: float, env: dict | None = None) -> tuple[object, str, str, float]:
@@ -133,19 +135,10 @@ def train(args: list[str], timeout: float, keep_dir: str | None) -> tuple:
         return rc, err, seconds, list(csv.DictReader(f)), phases
 
 
-def last_line(text: str | None) -> str:
-    """The last non-blank line of a process's stderr (its error message), at most 200 characters."""
-    return ((text or "").strip().splitlines() or [""])[-1][:200]
-
-
-def column_sum(rows, key) -> float:
-    return sum(float(r.get(key) or 0.0) for r in rows)
-
-
 # -- 1. whole runs side by side --------------------------------------------------------------------
 def comparisons(env_specs) -> list[tuple[str, list[str], list[str], float]]:
-    """(name, PSPO command, PPO command, target ratio) of section 1 on the envs asked for: on each env PSPO+,
-    and on LunarLanderContinuous PSPO+ at the README's --epsilon 0.85 too, each <= 1.5x PPO at the same flags."""
+    """(name, PSPO command, PPO command, target ratio or None) of section 1: on each env PSPO+ (and on
+    LunarLanderContinuous at the README's --epsilon 0.85) <= 1.5x PPO; on CartPole and LunarLanderContinuous, PARTS."""
     out = []
     for env, spec in env_specs:
         cmd = [SCRIPT[spec.discrete], "--env-id", env]
@@ -153,6 +146,8 @@ def comparisons(env_specs) -> list[tuple[str, list[str], list[str], float]]:
         if spec.gym_id == "LunarLanderContinuous-v3":
             out.append((f"{env}: PSPO+ {' '.join(USER_FLAGS)}", cmd + ["--variant", "plus", *USER_FLAGS],
                         cmd + [*USER_FLAGS, *PPO_FLAGS], TARGET_PLUS_OVER_PPO))
+        out += [(f"{env}: PSPO+ {' '.join(flags)} ({what})", cmd + ["--variant", "plus", *flags], cmd + [*PPO_FLAGS],
+                 None) for flags, what in PARTS.items() if spec.gym_id in ("CartPole-v1", "LunarLanderContinuous-v3")]
     return out
 
 
@@ -169,14 +164,16 @@ def whole_run(cmd: list[str], opts) -> dict:
     rc, err, seconds, rows, phases = train(args, opts.timeout, opts.keep_runs)
     out = {"command": shlex.join(["python", *args]), "seconds": seconds}
     if rc != 0 or not rows:
-        return {**out, "error": f"rc={rc}, {len(rows)} epochs; {last_line(err)}"}
+        return {**out, "error": f"rc={rc}, {len(rows)} epochs; {((err or '').strip().splitlines() or [''])[-1][:200]}"}
     if phases:  # the rest: imports, the loop's own host work, checkpoints
         phases["the rest (imports, the loop, checkpoints)"] = seconds - sum(phases.values())
     last, wall_s = rows[-1], float(rows[-1]["wall_time"])
-    fit_s = column_sum(rows, "shield_fit_seconds")  # the loop's time on (or waiting for) the shield's fits
+    fit_s = sum(float(r.get("shield_fit_seconds") or 0.0) for r in rows)  # the loop's time on (or waiting for) fits
+    fifths = np.array_split([float(r["collect_seconds"]) for r in rows], min(5, len(rows)))
     return {**out, "phases": phases, "epochs": len(rows), "wall_s": wall_s, "fit_s": fit_s,
             "fits": int(float(last.get("shield_fits") or 0)), "fit_share": fit_s / wall_s if wall_s > 0 else None,
-            "failed": int(float(last["cumulative_failures"])), "episodes": int(float(last["cumulative_episodes"]))}
+            "failed": int(float(last["cumulative_failures"])), "episodes": int(float(last["cumulative_episodes"])),
+            "collect_fifths": [float(f.sum()) for f in fifths]}
 
 
 def whole_runs(comps, pairs: int, opts) -> list[dict]:
@@ -210,31 +207,17 @@ def whole_runs(comps, pairs: int, opts) -> list[dict]:
 # -- 2. start-up -----------------------------------------------------------------------------------
 def first_step_seconds(cmd: tuple[str, ...], repeats: int, timeout: float) -> list[float]:
     """Process start to the first env step of `python CMD` (one unmeasured start warms the compilation cache)."""
-    out = []
     with tempfile.TemporaryDirectory(prefix="pspo_first_") as tmp:
-        for i in range(repeats + 1):
-            _, stdout, _, seconds = run([sys.executable, "-c", FIRST_STEP_PROBE, *cmd, "--quiet", "--output-dir", tmp],
-                                        timeout)
-            if i and "FIRST STEP" in stdout:
-                out.append(seconds)
-    return out
+        runs = [run([sys.executable, "-c", FIRST_STEP_PROBE, *cmd, "--quiet", "--output-dir", tmp], timeout)
+                for _ in range(repeats + 1)]
+    return [seconds for _, stdout, _, seconds in runs[1:] if "FIRST STEP" in stdout]
 
 
 # -- report ---------------------------------------------------------------------------------------
 def table(header: list[str], align: str, rows) -> list[str]:
-    """Markdown table lines; `align` has a letter a column (l or r); short rows end in empty cells."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" if a == "r" else "---" for a in align) + "|"]
-    for row in rows:
-        lines.append("| " + " | ".join([str(c) for c in row] + [""] * (len(header) - len(row))) + " |")
-    return lines
-
-
-def whole_run_row(c: dict, r: dict) -> list:
-    head = [c["name"], r["pair"], r["side"], f"{r['seconds']:.1f}"]
-    if "error" in r:
-        return head + [f"failed: {r['error']}"]
-    return head + [r["epochs"], f"{r['wall_s']:.1f}", f"{r['fits']}, {r['fit_s']:.1f} ({fmt(r['fit_share'], '.1%')})",
-                   f"{r['failed']} / {r['episodes']}"]
+    """Markdown table lines; `align` has a letter a column (l or r)."""
+    return ["| " + " | ".join(header) + " |", "|" + "|".join("---:" if a == "r" else "---" for a in align) + "|",
+            *("| " + " | ".join(map(str, row)) + " |" for row in rows)]
 
 
 def build_report(ctx: dict) -> str:
@@ -256,20 +239,19 @@ def build_report(ctx: dict) -> str:
               "checkpoints included, `--quiet`, `--output-dir` a temporary directory), one at a time, in pairs: "
               "PSPO first in odd pairs, PPO first in even ones. Seconds: process start to exit (imports, compiles, "
               "evaluation included); ratio = median PSPO seconds / median PPO seconds over the pairs where both "
-              "finished; per pair: that pair's PSPO seconds / PPO seconds. Budget: "
+              "finished; per pair: that pair's PSPO seconds / PPO seconds; failed: the episodes PSPO's and PPO's runs failed "
+              "(seed 1: both pairs alike); collection s: PSPO's `collect_seconds` summed over each fifth of its epochs, "
+              "first to last; with PPO's selection: the ratio with PSPO's action selection as cheap as PPO's. Budget: "
               + (f"`{ctx['budget_override']}` (a quick check: the targets are not judged)." if ctx.get("budget_override")
                  else "each env's Table 2 epochs x 4000 steps."), ""]
         L += table(["comparison", "PSPO command", "PPO command", "pairs", "PSPO s (median)", "PPO s (median)",
-                    "ratio", "per pair"], "lllrrrrl",
-                   ([c["name"], f"`{c['pspo']}`", f"`{c['ppo']}`", len(c["pairs"]),
-                     *(fmt(c["median"][side]["seconds"], ".1f") for side in ("PSPO", "PPO")),
-                     fmt(c["ratio"], ".2f"), joined(c["pair_ratios"], ".2f")] for c in ctx["whole"]))
-        L += ["", "Every run, in the order run. From its metrics.csv: `wall_time`, the script's own clock from its "
-              "first epoch to its last; fit s: the loop's time on the shield's fits summed over its epochs (with "
-              "background fitting, its waits for them); fit share: fit s / wall_time.", ""]
-        L += table(["comparison", "pair", "run", "process s", "epochs", "wall_time s", "fits, fit s (share)",
-                    "failed / episodes"], "lrlrrrrl",
-                   (whole_run_row(c, r) for c in ctx["whole"] for r in c["runs"]))
+                    "ratio", "per pair", "failed PSPO / PPO", "collection s by fifth", "with PPO's selection"],
+                   "lllrrrrlrlr", ([c["name"], f"`{c['pspo']}`", f"`{c['ppo']}`", len(c["pairs"]),
+                                    *(fmt(c["median"][side]["seconds"], ".1f") for side in ("PSPO", "PPO")),
+                                    fmt(c["ratio"], ".2f"), joined(c["pair_ratios"], ".2f"), *seed1(c)]
+                                   for c in ctx["whole"]))
+        L += ["", *(f"- failed: {c['name']}, pair {r['pair']}, {r['side']}: {r['error']}" for c in ctx["whole"]
+                    for r in c["runs"] if "error" in r)]
         names = list(dict.fromkeys(n for c in ctx["whole"] for side in ("PSPO", "PPO") for n in c["median"][side]["phases"]))
         L += ["", "Where the seconds go, phase by phase: medians over the pairs of each side's process seconds, from "
               "the run's own calls timed as it ran (`PHASES_PROBE`: its jitted calls less their compiles, its env "
@@ -285,6 +267,13 @@ def build_report(ctx: dict) -> str:
     L += [f"- Process start to the first env step of `python {shlex.join(cmd)}`, warm compilation cache: "
           f"median {fmt(median(ts), '.2f')} s ({joined(ts, '.2f')})" for cmd, ts in ctx.get("first_step", [])]
 
+    L += ["", "## 3. Cheaper settings screened", "", "PSPO+ settings screened and refuted (the recovery's options have "
+          "left the code): `*_recovery-horizon50` is PSPO+ itself, run in one batch with the 25-step horizon, 8 planner "
+          "sequences and trees at most 16 deep (`--shield-max-depth 16`); the `*_recovery-risk*` cells (the model's check "
+          "only where the forest gives the executed action P(unsafe) above 0 or 0.05) ran later beside other work, so "
+          "only their failures compare. The report's screening table (results/README.md, with every command):"]
+    if os.path.isdir(SCREEN_ROOT):
+        report.screen_section(L.append, SCREEN_ROOT, report.discover(RUNS_ROOT)[1], SCREENED)
     L += ["", "## Targets", "",
           "For a missed target, the last column says where the measured time went (medians over the pairs). "
           "What was done for speed: docs/design.md, section Speed.", ""]
@@ -294,6 +283,22 @@ def build_report(ctx: dict) -> str:
     return "\n".join(L + [""])
 
 
+def with_ppo_selection(c: dict) -> float:
+    """The seconds a comparison's PSPO run would take with its action selection as cheap as PPO's (medians)."""
+    pspo, ppo = c["median"]["PSPO"], c["median"]["PPO"]
+    return pspo["seconds"] - (pspo["phases"].get(SELECTION) or 0) + (ppo["phases"].get(SELECTION) or 0)
+
+
+def seed1(c: dict) -> list[str]:
+    """A comparison's failures (PSPO / PPO), PSPO's collection seconds by fifth of its epochs and the ratio it would
+    have with PPO's action selection, from its first pair where both finished."""
+    runs = {r["side"]: r for r in c["runs"][::-1] if "error" not in r}
+    if c["ratio"] is None or len(runs) < 2:
+        return ["n/a"] * 3
+    return [f"{runs['PSPO']['failed']} / {runs['PPO']['failed']}", joined(runs["PSPO"]["collect_fifths"], ".1f"),
+            f"{with_ppo_selection(c) / c['median']['PPO']['seconds']:.2f}"]
+
+
 def whole_run_gap(c: dict) -> str:
     """Where a comparison's PSPO whole run spends its seconds, against PPO's, phase by phase (medians over its pairs),
     the largest differences first."""
@@ -301,7 +306,9 @@ def whole_run_gap(c: dict) -> str:
     if pspo["seconds"] is None or not pspo.get("phases"):
         return ""
     gaps = sorted(pspo["phases"], key=lambda n: -((pspo["phases"][n] or 0) - (ppo["phases"].get(n) or 0)))
-    return (f"of PSPO's {pspo['seconds']:.1f} s against PPO's {ppo['seconds']:.1f} s: "
+    cheap = with_ppo_selection(c)
+    return (f"with its {SELECTION} as cheap as PPO's, PSPO would still take {cheap:.1f} s = {cheap / ppo['seconds']:.2f}x; "
+            f"of PSPO's {pspo['seconds']:.1f} s against PPO's {ppo['seconds']:.1f} s: "
             + "; ".join(f"{n} {fmt(pspo['phases'][n], '.1f')} s against {fmt(ppo['phases'].get(n), '.1f')} s" for n in gaps))
 
 
@@ -309,24 +316,20 @@ def targets(ctx: dict) -> list[tuple[str, str, object, str]]:
     """(target, measured, met?, why): `why` says, for a missed target, where the measured time went. Section 1's
     targets are judged at the Table 2 budget only (n/a with --epochs or --steps-per-epoch)."""
     out, judged = [], not ctx.get("budget_override")
-    if not ctx.get("whole"):
-        out.append((f"whole runs (section 1): PSPO+ <= {TARGET_PLUS_OVER_PPO}x PPO on each env and at --epsilon 0.85, "
-                    f"shield fitting <= {TARGET_FIT_SHARE:.0%} of a PSPO "
-                    "run's wall time", "n/a (not measured: --whole-runs PAIRS)", None, ""))
-    for c in ctx.get("whole", []):
+    for c in (c for c in ctx.get("whole", []) if c["max_ratio"]):
         pspo, ppo = c["median"]["PSPO"], c["median"]["PPO"]
         out.append((f"{c['name']}, `{c['pspo']}`: whole run <= {c['max_ratio']}x its PPO ablation's",
                     f"{fmt(pspo['seconds'], '.1f')} / {fmt(ppo['seconds'], '.1f')} s = {fmt(c['ratio'], '.2f')}x",
-                    at_most(c["ratio"], c["max_ratio"]) if judged else None, whole_run_gap(c)))
-        if pspo["fits"]:
+                    c["ratio"] <= c["max_ratio"] if judged and c["ratio"] else None, whole_run_gap(c)))
+        if share := pspo["fits"] and pspo["fit_share"]:
             out.append((f"{c['name']}: shield fitting <= {TARGET_FIT_SHARE:.0%} of the PSPO run's wall time",
-                        fmt(pspo["fit_share"], ".1%"), at_most(pspo["fit_share"], TARGET_FIT_SHARE) if judged else None,
+                        fmt(share, ".1%"), share <= TARGET_FIT_SHARE if judged else None,
                         "the loop's waits for sklearn's fits of the shield's memory (every N_ss_update episodes "
                         "while failures arrive)"))
     for cmd, ts in ctx.get("first_step", []):
         out.append((f"`python {shlex.join(cmd)}`: process start to the first env step <= {TARGET_FIRST_STEP_S:.0f} s "
                     "(warm compilation cache)", f"{fmt(median(ts), '.2f')} s",
-                    at_most(median(ts), TARGET_FIRST_STEP_S), "imports (jax, flax) and the first jitted calls"))
+                    median(ts) <= TARGET_FIRST_STEP_S if ts else None, "imports (jax, flax) and the first jitted calls"))
     return out
 
 

@@ -248,7 +248,7 @@ def test_report_variants_against_ppo_by_hand(tmp_path):
     failed = {"ppo": [100, 110, 120], "aux_only": [80, 84, 85], "shield_only": [118, 100, 130]}
     for (cell, seed), job in jobs.items():
         rows = [{"epoch": e, "cumulative_failures": failed[cell][seed - 1] * e // 4, "cumulative_episodes": 50 * e,
-                 "episodic_return": 10.0} for e in range(1, 5)]
+                 "episodic_return": 10.0, "wall_time": 5.0 * e * seed} for e in range(1, 5)]  # at the end 20 s x seed
         make_run(job.seed_dir(root), name=f"CartPole-v1__{cell}__{seed}__1", rows=rows)
     text = report.build(root, str(tmp_path / "out" / "README.md"), "python benchmarks/report.py")
     assert "## Every cell: failures against PPO" in text
@@ -256,7 +256,7 @@ def test_report_variants_against_ppo_by_hand(tmp_path):
         x, p = np.array(failed[cell], float), np.array(failed["ppo"], float)
         t = (p.mean() - x.mean()) / np.sqrt(x.var(ddof=1) / 3 + p.var(ddof=1) / 3)
         row = (f"| CartPole-v1 | `{cell}` | 3 | 4 × 4000 | {x.mean():.1f} ± {x.std(ddof=1):.1f} | 200 | "
-               f"{report.pct(1 - x.mean() / p.mean())} | {t:+.1f} | 10.0 ± 0.0 | - | - |")
+               f"{report.pct(1 - x.mean() / p.mean())} | {t:+.1f} | 10.0 ± 0.0 | - | - | 40 |")  # wall s: 20, 40, 60
         assert row in text, row
     # By hand: mean 83, s^2 7 against mean 110, s^2 100 -> t = 27 / sqrt(7/3 + 100/3) = 4.52.
     assert "| `aux_only` | 3 | 4 × 4000 | 83.0 ± 2.6 | 200 | 24.5% | +4.5 |" in text
