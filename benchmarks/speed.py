@@ -291,7 +291,7 @@ def with_ppo_selection(c: dict) -> float:
 
 def seed1(c: dict) -> list[str]:
     """A comparison's failures (PSPO / PPO), PSPO's collection seconds by fifth of its epochs and the ratio it would
-    have with PPO's action selection, from its first pair where both finished."""
+    have with PPO's action selection, from each side's first finished run (seed 1 fails alike in every pair)."""
     runs = {r["side"]: r for r in c["runs"][::-1] if "error" not in r}
     if c["ratio"] is None or len(runs) < 2:
         return ["n/a"] * 3
