@@ -575,7 +575,7 @@ def runs_and_commands(w, root: str, runs: list[RunInfo], heading: str, what: str
 
 def screen_section(w, screen_root: str, cells: dict, only: re.Pattern | None = None) -> None:
     """The runs under `screen_root` against `cells`' (the main root's) `ppo` and `pspo` cut at their budget; `only`:
-    the table of the cells it matches alone (benchmarks/speed.py's trade-off)."""
+    the table of the cells it matches alone (benchmarks/speed.py's section 3)."""
     runs, screened = discover(screen_root)
     screened = {k: v for k, v in screened.items() if only is None or only.fullmatch(k[1])}
     w("" if only else "## Screening runs\n")
